@@ -1,0 +1,213 @@
+"""Dynamics terms per control step, from MJX (jit / vmap / grad, GPU) or C MuJoCo (CPU, ~10 µs).
+
+Both producers return the same :class:`Terms` record and agree to float64 round-off (tested):
+
+* :func:`mjx_terms` / :func:`terms_from_mjx_data` — pure JAX through ``mujoco.mjx``; only the
+  smooth-dynamics stages the controller needs run (kinematics, COM positions, composite rigid
+  body inertia, COM velocities, RNE bias) — no collision detection, no constraint assembly.
+* :func:`mujoco_terms` — C MuJoCo (``mj_kinematics``, ``mj_comPos``, ``mj_makeM``,
+  ``mj_comVel``, ``mj_rne``, ``mj_fullM``, ``mj_jacSite``, ``mj_jacDot``), for the CPU
+  single-instance real-time path; :class:`TermsBuffer` reuses its output arrays.
+
+Conventions: ``M q̈ + h = τ`` (eq. 1) with ``h`` MuJoCo's ``qfrc_bias`` (Coriolis, centrifugal
+and gravity; passive joint damping is *not* in ``h``). Frame Jacobians are in the world frame,
+rows 0:3 the linear velocity of the frame origin and rows 3:6 the angular velocity, so the task
+acceleration is ``ẍ = J q̈ + J̇ q̇`` (eq. 2).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from hqp_jax.robot import Robot
+
+
+class Terms(NamedTuple):
+    """Dynamics and kinematics quantities of one state (add a leading axis when batched).
+
+    Attributes:
+        q: (nq,) joint positions [rad | m].
+        qd: (nv,) joint velocities [rad/s | m/s].
+        M: (nv, nv) joint-space inertia matrix [kg m² | kg].
+        h: (nv,) bias forces ``C(q, q̇) q̇ + g(q)`` (MuJoCo ``qfrc_bias``) [N m | N].
+        J: (nf, 6, nv) frame Jacobians, world frame; rows 0:3 linear, 3:6 angular.
+        Jdqd: (nf, 6) ``J̇ q̇`` in the same rows [m/s², rad/s²].
+        pos: (nf, 3) frame origins in world [m].
+        rot: (nf, 3, 3) frame orientations ``R_wf`` (columns are the frame axes in world).
+        vel: (nf, 6) frame twists ``J q̇`` (linear, angular) [m/s, rad/s].
+    """
+
+    q: jax.Array
+    qd: jax.Array
+    M: jax.Array
+    h: jax.Array
+    J: jax.Array
+    Jdqd: jax.Array
+    pos: jax.Array
+    rot: jax.Array
+    vel: jax.Array
+
+
+# ---------------------------------------------------------------------------------------------
+# MJX producer
+
+
+def put_model(robot: Robot) -> mjx.Model:
+    """The MJX model of ``robot`` (float dtype follows ``jax_enable_x64``)."""
+    if robot.model.ntendon:
+        raise ValueError("models with tendons are not supported by the MJX terms producer")
+    return mjx.put_model(robot.model)
+
+
+def smooth_stages(mx: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """Run the smooth-dynamics stages the controller needs on ``d`` (qpos, qvel set).
+
+    kinematics → COM positions → composite rigid body inertia (fills M) → COM velocities
+    (fills ``cdof_dot``) → RNE without acceleration (fills ``qfrc_bias`` = h). No collision,
+    no constraint rows, no actuation.
+    """
+    d = mjx.kinematics(mx, d)
+    d = mjx.com_pos(mx, d)
+    d = mjx.crb(mx, d)
+    d = mjx.com_vel(mx, d)
+    return mjx.rne(mx, d)
+
+
+def _frame_masks(robot: Robot) -> np.ndarray:
+    """(nf, nv) bool: dofs that move each task frame (static, from the body tree)."""
+    m = robot.model
+    masks = np.zeros((robot.nf, m.nv), dtype=bool)
+    for f, body in enumerate(robot.frame_bodies):
+        chain = set()
+        b = int(body)
+        while b > 0:
+            chain.add(b)
+            b = int(m.body_parentid[b])
+        masks[f] = [int(m.dof_bodyid[i]) in chain for i in range(m.nv)]
+    return masks
+
+
+def terms_from_mjx_data(robot: Robot, mx: mjx.Model, d: mjx.Data) -> Terms:
+    """Assemble :class:`Terms` from MJX data on which :func:`smooth_stages` has run.
+
+    ``J̇`` of a point p on body b (MuJoCo ``mj_jacDot``): with ``c`` the subtree COM of b's
+    root, ``o = p − c`` and the body's COM-based twist ``(ω_b, v_b)``, column i is
+    ``ċdof_i,lin + ċdof_i,ang × o + cdof_i,ang × (v_b − o × ω_b)`` (linear) and
+    ``ċdof_i,ang`` (angular), for the dofs that move b.
+    """
+    masks = jnp.asarray(_frame_masks(robot), dtype=d.qvel.dtype)  # (nf, nv)
+    sites = np.asarray(robot.frame_sites)
+    bodies = np.asarray(robot.frame_bodies)
+    roots = np.asarray(robot.model.body_rootid)[bodies]
+    pos = d.site_xpos[sites]  # (nf, 3)
+    rot = d.site_xmat[sites].reshape(-1, 3, 3)
+    cdof = d.cdof  # (nv, 6): angular, linear
+    cdof_dot = d.cdof_dot
+    offset = pos - d.subtree_com[roots]  # (nf, 3)
+
+    def one(o, mask, cvel_b):
+        jacp = cdof[:, 3:] + jnp.cross(cdof[:, :3], o)  # (nv, 3)
+        jacr = cdof[:, :3]
+        v_point = cvel_b[3:] - jnp.cross(o, cvel_b[:3])
+        jdp = cdof_dot[:, 3:] + jnp.cross(cdof_dot[:, :3], o) + jnp.cross(cdof[:, :3], v_point)
+        jdr = cdof_dot[:, :3]
+        J = (jnp.concatenate([jacp, jacr], axis=1) * mask[:, None]).T  # (6, nv)
+        Jd = (jnp.concatenate([jdp, jdr], axis=1) * mask[:, None]).T
+        return J, Jd @ d.qvel
+
+    J, Jdqd = jax.vmap(one)(offset, masks, d.cvel[bodies])
+    return Terms(
+        q=d.qpos,
+        qd=d.qvel,
+        M=mjx.full_m(mx, d),
+        h=d.qfrc_bias,
+        J=J,
+        Jdqd=Jdqd,
+        pos=pos,
+        rot=rot,
+        vel=J @ d.qvel,
+    )
+
+
+def make_mjx_terms(robot: Robot, mx: mjx.Model | None = None):
+    """A pure function ``(qpos, qvel) -> Terms`` closing over the model and a data template.
+
+    Closing over the model (rather than passing it) keeps per-call pytree overhead off the
+    single-instance path; the returned function is jit-, vmap- and grad-able.
+    """
+    mx = put_model(robot) if mx is None else mx
+    d0 = mjx.make_data(mx)
+
+    def terms(qpos: jax.Array, qvel: jax.Array) -> Terms:
+        d = d0.replace(qpos=qpos, qvel=qvel)
+        return terms_from_mjx_data(robot, mx, smooth_stages(mx, d))
+
+    return terms
+
+
+def mjx_terms(robot: Robot, mx: mjx.Model, qpos: jax.Array, qvel: jax.Array) -> Terms:
+    """:class:`Terms` at ``(qpos, qvel)`` through MJX (convenience form of make_mjx_terms)."""
+    d = mjx.make_data(mx).replace(qpos=qpos, qvel=qvel)
+    return terms_from_mjx_data(robot, mx, smooth_stages(mx, d))
+
+
+# ---------------------------------------------------------------------------------------------
+# C MuJoCo producer
+
+
+class TermsBuffer:
+    """Preallocated numpy outputs for :func:`mujoco_terms` (no allocation per call)."""
+
+    def __init__(self, robot: Robot):
+        nv, nf = robot.nv, robot.nf
+        self.M = np.zeros((nv, nv))
+        self.h = np.zeros(nv)
+        self.J = np.zeros((nf, 6, nv))
+        self.Jd = np.zeros((nf, 6, nv))
+        self.Jdqd = np.zeros((nf, 6))
+        self.pos = np.zeros((nf, 3))
+        self.rot = np.zeros((nf, 3, 3))
+        self.vel = np.zeros((nf, 6))
+
+
+def mujoco_terms(robot: Robot, data: mujoco.MjData, buf: TermsBuffer | None = None) -> Terms:
+    """:class:`Terms` of ``data``'s (qpos, qvel) through C MuJoCo (numpy arrays, float64).
+
+    Runs only the stages needed (``mj_kinematics``, ``mj_comPos``, ``mj_makeM``, ``mj_comVel``,
+    ``mj_rne``); ``data`` is modified in those fields. Passing a ``buf`` reuses its arrays (the
+    returned arrays are then views of the buffer: copy them to keep them across calls).
+    """
+    m = robot.model
+    buf = TermsBuffer(robot) if buf is None else buf
+    mujoco.mj_kinematics(m, data)
+    mujoco.mj_comPos(m, data)
+    mujoco.mj_makeM(m, data)
+    mujoco.mj_comVel(m, data)
+    mujoco.mj_rne(m, data, 0, buf.h)
+    mujoco.mj_fullM(m, data, buf.M)
+    for f, (site, body) in enumerate(zip(robot.frame_sites, robot.frame_bodies, strict=True)):
+        J, Jd = buf.J[f], buf.Jd[f]
+        mujoco.mj_jacSite(m, data, J[:3], J[3:], int(site))
+        p = data.site_xpos[site]
+        mujoco.mj_jacDot(m, data, Jd[:3], Jd[3:], p, int(body))
+        buf.pos[f] = p
+        buf.rot[f] = data.site_xmat[site].reshape(3, 3)
+    np.matmul(buf.Jd, data.qvel, out=buf.Jdqd)
+    np.matmul(buf.J, data.qvel, out=buf.vel)
+    return Terms(
+        q=data.qpos.copy(),
+        qd=data.qvel.copy(),
+        M=buf.M,
+        h=buf.h,
+        J=buf.J,
+        Jdqd=buf.Jdqd,
+        pos=buf.pos,
+        rot=buf.rot,
+        vel=buf.vel,
+    )
