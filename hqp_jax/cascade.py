@@ -1,0 +1,467 @@
+"""The HQP cascade: rHQP (paper §3), conventional HQP (paper §2) and OSF, on the same tasks.
+
+Every priority level k supplies task rows ``A_k q̈ = b_k`` (``hqp_jax.tasks``). The cascade
+returns the applied torque τ such that, lexicographically,
+
+1. level 1 minimizes its slack ``‖w_1‖²`` with ``w_1 = b_1 − A_1 q̈`` (eqs. 3–4 / 14–15),
+2. level k minimizes ``‖w_k‖²`` while every higher level keeps what it achieved (eqs. 7–8 /
+   16–17),
+3. a final QP picks one torque among what is left (eqs. 9–10 / 18–19),
+
+subject to the torque box ``τ̲ ≤ τ ≤ τ̄``, the joint-acceleration box ``q̲̈ ≤ q̈ ≤ q̈̄``
+(switchable) and optional slack boxes ``w̲_k ≤ w_k ≤ w̄_k``.
+
+Formulations (same tasks, same bounds, same physical objective):
+
+* ``"rhqp"`` — decision ``τ*`` (n) with ``q̈ = M⁻¹ τ*`` and ``τ = τ* + h`` (eqs. 13, 20). The
+  torque box is on the *applied* torque, ``τ̲ − h ≤ τ* ≤ τ̄ − h``; the q̈ box is a general row
+  block ``q̲̈ ≤ M⁻¹ τ* ≤ q̈̄`` (not a box on τ*, which the paper glosses over).
+* ``"hqp"`` — decision ``(q̈, τ)`` (2n) with the dynamics ``M q̈ − τ = −h`` (eq. 1) held as n
+  equality rows of every QP.
+* ``"osf"`` — Khatib's operational-space formulation: recursive dynamically consistent
+  null-space projection in closed form, no inequalities. Timing and accuracy baseline.
+
+How the levels are solved (this is where we go beyond the paper; ``../shared/DESIGN.md`` §3):
+
+* The slack is eliminated by substitution, ``w_k = b_k − G_k x`` (``G_k`` the task rows in the
+  decision space), so level k minimizes ``½‖G_k x − b_k‖²``; slack boxes become rows.
+* Hand-over by **null-space elimination**: the rows level k must keep — all higher task rows and
+  every bound row whose multiplier was clearly non-zero at a higher level (by complementary
+  slackness such a bound is active at *every* optimum of that level, so it is frozen exactly) —
+  are stacked, row-normalized, and their null space ``Z`` (an orthonormal basis from ``eigh``,
+  fixed shape n_x × n_x with masked columns) parametrizes ``x = x_{k−1} + Z z``. The higher
+  levels' achieved task values then hold by construction, to round-off, and lower levels do not
+  face the degenerate feasible sets that pinned equality rows + active bounds create.
+* Each reduced QP is solved by the fixed-iteration ADMM of :mod:`hqp_jax.qp` (with polish),
+  warm-started from the previous control step's level solution.
+
+Both ``hqp`` and ``rhqp`` use exactly this machinery; what differs is exactly what the paper
+changes — q̈ as variables and the dynamics as equality rows (hqp) versus neither (rhqp).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from hqp_jax import qp as qpsolve
+from hqp_jax.dynamics import Terms
+from hqp_jax.tasks import TaskRows
+
+FORMULATIONS = ("rhqp", "hqp", "osf")
+REGULARIZATIONS = ("torque", "accel")
+
+# Status bits of CascadeInfo.status (0 = all good).
+OK = 0
+NON_FINITE_INPUT = 1  # non-finite terms/targets/gains/bounds: the fallback torque was returned
+QP_NOT_SOLVED = 2  # some level's QP did not reach tolerance (see per-level status)
+CLIPPED = 4  # the safety clip changed τ by more than clip_tol
+INFEASIBLE = 8  # some level's QP reported primal infeasibility (bounds contradictory)
+
+
+@dataclasses.dataclass(frozen=True)
+class CascadeConfig:
+    """Static configuration of the cascade (hashable; changing it recompiles).
+
+    Attributes:
+        formulation: ``"rhqp"`` | ``"hqp"`` | ``"osf"``.
+        accel_bounds: include the joint-acceleration rows ``q̲̈ ≤ q̈ ≤ q̈̄``.
+        slack_bounds: per level (or one bool for all): include rows ``w̲_k ≤ w_k ≤ w̄_k``.
+        regularization: final objective; ``"torque"`` = ``½ Σ W_i τ_i²`` of the applied torque
+            (eq. 9 / 18 made consistent: ``‖τ* + h‖²`` in rhqp); ``"accel"`` = acceleration
+            energy ``½ q̈ᵀ M q̈ = ½ τ*ᵀ M⁻¹ τ*`` weighted by the scalar ``reg_weight[0]``
+            (OSF's metric: with it, rhqp equals osf when no inequality is active).
+        qp: ADMM settings of the task levels.
+        reg_qp: ADMM settings of the regularization QP (default: ``qp``).
+        rank_tol: eigenvalue threshold (relative to the largest) of the row-normalized Gram
+            matrix below which a direction counts as free (null space).
+        freeze_tol: a bound row is frozen for lower levels when its multiplier exceeds
+            ``freeze_tol · (1 + ‖y‖_∞)`` and it is active to ``active_tol``.
+        active_tol: primal activity tolerance for freezing (relative to ``1 + |bound|``).
+        clip_tol: a safety clip larger than this sets the ``CLIPPED`` status bit [N m].
+        fallback_damping: joint damping of the fallback torque ``h − k q̇`` [N m s/rad].
+    """
+
+    formulation: str = "rhqp"
+    accel_bounds: bool = True
+    slack_bounds: bool | tuple[bool, ...] = False
+    regularization: str = "torque"
+    qp: qpsolve.ADMMSettings = qpsolve.ADMMSettings()
+    reg_qp: qpsolve.ADMMSettings | None = None
+    rank_tol: float = 1e-11
+    freeze_tol: float = 1e-7
+    active_tol: float = 1e-6
+    clip_tol: float = 1e-6
+    fallback_damping: float = 5.0
+
+    def __post_init__(self):
+        if self.formulation not in FORMULATIONS:
+            raise ValueError(f"formulation must be one of {FORMULATIONS}, got {self.formulation!r}")
+        if self.regularization not in REGULARIZATIONS:
+            raise ValueError(
+                f"regularization must be one of {REGULARIZATIONS}, got {self.regularization!r}"
+            )
+        for name in ("rank_tol", "freeze_tol", "active_tol", "clip_tol", "fallback_damping"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+
+    def slack_bounded(self, k: int) -> bool:
+        if isinstance(self.slack_bounds, bool):
+            return self.slack_bounds
+        return bool(self.slack_bounds[k])
+
+
+class Bounds(NamedTuple):
+    """Traced limits of one control step (new values never recompile).
+
+    Attributes:
+        tau_min, tau_max: (nv,) applied-torque limits [N m | N].
+        qdd_min, qdd_max: (nv,) joint-acceleration limits [rad/s² | m/s²] (used when
+            ``accel_bounds``).
+        reg_weight: (nv,) weights W of the torque regularization (``"torque"``), or its first
+            entry scales the acceleration energy (``"accel"``); must be > 0.
+        slack_min, slack_max: per level, (m_k,) slack limits (used where ``slack_bounds``);
+            ``()`` when no level bounds its slack.
+    """
+
+    tau_min: jax.Array
+    tau_max: jax.Array
+    qdd_min: jax.Array
+    qdd_max: jax.Array
+    reg_weight: jax.Array
+    slack_min: tuple = ()
+    slack_max: tuple = ()
+
+
+class LevelInfo(NamedTuple):
+    """What one level's QP did (task levels; the regularization has ``slack`` of size 0)."""
+
+    slack: jax.Array  # (m_k,) w_k = b_k − A_k q̈ at the final torque
+    prim_res: jax.Array  # () ADMM primal residual of the reduced QP
+    dual_res: jax.Array  # () dual residual
+    status: jax.Array  # () int32, hqp_jax.qp status code
+    n_active: jax.Array  # () int32, bound rows active (|y| > freeze threshold) at this level
+    n_free: jax.Array  # () int32, dimension of the null space this level optimized over
+
+
+class CascadeInfo(NamedTuple):
+    """Diagnostics of one cascade solve."""
+
+    levels: tuple  # K task levels then the regularization QP, each a LevelInfo
+    qdd: jax.Array  # (nv,) joint acceleration the torque produces, M⁻¹(τ − h)
+    clip: jax.Array  # () max |τ_returned − τ_cascade| of the safety clip [N m]
+    status: jax.Array  # () int32 status bits (OK, NON_FINITE_INPUT, ...)
+
+
+class CascadeState(NamedTuple):
+    """Warm start carried across control steps: each QP's solution in the decision space."""
+
+    x: tuple  # per QP (task levels + regularization), (n_x,)
+    y: tuple  # per QP, (rows,) bound-row multipliers
+
+
+# ---------------------------------------------------------------------------------------------
+# Formulation layouts
+
+
+class _Layout(NamedTuple):
+    """The decision space of one formulation at one state (all arrays traced)."""
+
+    n_x: int
+    task: object  # (TaskRows) -> (G (m, n_x), c (m,))
+    rows_C: jax.Array  # (r, n_x) bound rows (torque box, accel rows; slack rows come per level)
+    rows_lo: jax.Array  # (r,)
+    rows_hi: jax.Array  # (r,)
+    rows_eq: tuple  # static bools: equality rows (never frozen)
+    reg_P: jax.Array  # (n_x, n_x) regularization objective ½xᵀPx + qᵀx
+    reg_q: jax.Array
+    tau: object  # x -> applied torque (nv,)
+    qdd: object  # x -> q̈ (nv,)
+
+
+def _layout(config: CascadeConfig, terms: Terms, bounds: Bounds, Minv: jax.Array) -> _Layout:
+    n = terms.M.shape[0]
+    h, M = terms.h, terms.M
+    eye = jnp.eye(n, dtype=M.dtype)
+    if config.regularization == "torque":
+        W = jnp.diag(bounds.reg_weight)
+    if config.formulation == "rhqp":
+        # x = τ*; q̈ = M⁻¹ τ*; τ = τ* + h (eqs. 13, 20)
+        C = [eye]
+        lo = [bounds.tau_min - h]
+        hi = [bounds.tau_max - h]
+        if config.accel_bounds:
+            C.append(Minv)
+            lo.append(bounds.qdd_min)
+            hi.append(bounds.qdd_max)
+        if config.regularization == "torque":
+            reg_P, reg_q = W, W @ h  # ½(τ*+h)ᵀW(τ*+h)
+        else:
+            reg_P, reg_q = bounds.reg_weight[0] * Minv, jnp.zeros(n, M.dtype)
+        return _Layout(
+            n_x=n,
+            task=lambda r: (r.A @ Minv, r.b),
+            rows_C=jnp.concatenate(C),
+            rows_lo=jnp.concatenate(lo),
+            rows_hi=jnp.concatenate(hi),
+            rows_eq=(False,) * (n * len(C)),
+            reg_P=reg_P,
+            reg_q=reg_q,
+            tau=lambda x: x + h,
+            qdd=lambda x: Minv @ x,
+        )
+    # hqp: x = (q̈, τ); dynamics M q̈ − τ = −h as equality rows (eq. 4)
+    zero = jnp.zeros((n, n), M.dtype)
+    C = [jnp.concatenate([M, -eye], axis=1), jnp.concatenate([zero, eye], axis=1)]
+    lo = [-h, bounds.tau_min]
+    hi = [-h, bounds.tau_max]
+    eq = (True,) * n + (False,) * n
+    if config.accel_bounds:
+        C.append(jnp.concatenate([eye, zero], axis=1))
+        lo.append(bounds.qdd_min)
+        hi.append(bounds.qdd_max)
+        eq += (False,) * n
+    if config.regularization == "torque":
+        reg_P = jax.scipy.linalg.block_diag(zero, W)
+    else:
+        reg_P = jax.scipy.linalg.block_diag(bounds.reg_weight[0] * M, zero)
+    return _Layout(
+        n_x=2 * n,
+        task=lambda r: (jnp.concatenate([r.A, jnp.zeros((r.A.shape[0], n), M.dtype)], 1), r.b),
+        rows_C=jnp.concatenate(C),
+        rows_lo=jnp.concatenate(lo),
+        rows_hi=jnp.concatenate(hi),
+        rows_eq=eq,
+        reg_P=reg_P,
+        reg_q=jnp.zeros(2 * n, M.dtype),
+        tau=lambda x: x[n:],
+        qdd=lambda x: x[:n],
+    )
+
+
+def _null_basis(R: jax.Array, n_x: int, rank_tol: float) -> tuple[jax.Array, jax.Array]:
+    """Orthonormal null-space basis of the rows R (r, n_x) with fixed shape (n_x, n_x).
+
+    Rows are normalized (zero rows stay zero), the Gram matrix ``R̂ᵀR̂`` is diagonalized, and
+    eigenvectors with eigenvalue ≤ ``rank_tol · max(1, λ_max)`` are kept; the others' columns
+    are zeroed. Returns (Z, dimension of the null space).
+    """
+    if R.shape[0] == 0:
+        return jnp.eye(n_x, dtype=R.dtype), jnp.asarray(n_x, jnp.int32)
+    norms = jnp.linalg.norm(R, axis=1, keepdims=True)
+    safe = jnp.where(norms > 0, norms, 1.0)
+    Rn = jnp.where(norms > 0, R / safe, 0.0)
+    lam, V = jnp.linalg.eigh(Rn.T @ Rn)
+    free = lam <= rank_tol * jnp.maximum(1.0, lam[-1])
+    return V * free[None, :].astype(R.dtype), jnp.sum(free).astype(jnp.int32)
+
+
+def _reduced_solve(P, q, C, lo, hi, x0, Z, warm_x, warm_y, settings):
+    """Solve min ½xᵀPx + qᵀx s.t. lo ≤ C x ≤ hi over x = x0 + Z z; returns (x, sol)."""
+    Pz = Z.T @ P @ Z
+    Pz = 0.5 * (Pz + Pz.T)
+    qz = Z.T @ (P @ x0 + q)
+    Cx0 = C @ x0
+    Az = C @ Z
+    lz, uz = lo - Cx0, hi - Cx0
+    zw = Z.T @ (warm_x - x0)
+    warm = qpsolve.QPState(x=zw, z=jnp.clip(Az @ zw, lz, uz), y=warm_y)
+    sol = qpsolve.solve(qpsolve.QP(P=Pz, q=qz, A=Az, l=lz, u=uz), settings, warm)
+    return x0 + Z @ sol.x, sol
+
+
+def _finite(tree) -> jax.Array:
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
+
+
+def _sanitize(tree):
+    return jax.tree.map(lambda x: jnp.where(jnp.isfinite(x), x, 0.0), tree)
+
+
+def fallback_torque(config: CascadeConfig, terms: Terms, bounds: Bounds) -> jax.Array:
+    """Safe torque for bad input: gravity/bias compensation plus joint damping, clipped.
+
+    ``τ = clip(h − k_d q̇, τ̲, τ̄)`` with non-finite entries of h, q̇ treated as 0 and
+    non-finite limits replaced by 0 (so the result is finite whatever the input).
+    """
+    h = jnp.where(jnp.isfinite(terms.h), terms.h, 0.0)
+    qd = jnp.where(jnp.isfinite(terms.qd), terms.qd, 0.0)
+    lo = jnp.where(jnp.isfinite(bounds.tau_min), bounds.tau_min, 0.0)
+    hi = jnp.where(jnp.isfinite(bounds.tau_max), bounds.tau_max, 0.0)
+    return jnp.clip(h - config.fallback_damping * qd, jnp.minimum(lo, hi), hi)
+
+
+def init_state(config: CascadeConfig, nv: int, task_dims: Sequence[int]) -> CascadeState:
+    """A zero warm start for a cascade with task levels of the given row counts."""
+    n_x = 2 * nv if config.formulation == "hqp" else nv
+    base = (2 if config.formulation == "hqp" else 1) * nv + (nv if config.accel_bounds else 0)
+    xs, ys = [], []
+    for k, m in enumerate(task_dims):
+        xs.append(jnp.zeros(n_x))
+        ys.append(jnp.zeros(base + (m if config.slack_bounded(k) else 0)))
+    xs.append(jnp.zeros(n_x))
+    ys.append(jnp.zeros(base))
+    return CascadeState(x=tuple(xs), y=tuple(ys))
+
+
+def solve(
+    config: CascadeConfig,
+    terms: Terms,
+    levels: Sequence[TaskRows],
+    bounds: Bounds,
+    state: CascadeState | None = None,
+) -> tuple[jax.Array, CascadeInfo, CascadeState]:
+    """Run the cascade: K task levels then the regularization; return (τ, info, new state).
+
+    Args:
+        config: static configuration.
+        terms: dynamics terms of the current state.
+        levels: K ≥ 1 task-row blocks in priority order (level 1 first); several tasks of one
+            level are stacked with ``tasks.stack``.
+        bounds: traced limits (see :class:`Bounds`).
+        state: warm start from the previous control step (``None``: zeros).
+
+    Returns:
+        tau: (nv,) applied torque [N m | N], finite and within ``[τ̲, τ̄]`` whatever the input.
+        info: :class:`CascadeInfo`.
+        state: the warm start for the next step.
+    """
+    levels = tuple(levels)
+    if not levels:
+        raise ValueError("the cascade needs at least one task level")
+    nv = terms.M.shape[0]
+    if state is None:
+        state = init_state(config, nv, [r.A.shape[0] for r in levels])
+    ok = _finite((terms, levels, bounds)) & jnp.all(bounds.tau_min <= bounds.tau_max)
+    safe_terms, safe_levels, safe_bounds = _sanitize((terms, levels, bounds))
+    # A sanitized M may be singular: keep the solve well defined, the result is discarded.
+    M = jnp.where(ok, safe_terms.M, jnp.eye(nv, dtype=terms.M.dtype))
+    safe_terms = safe_terms._replace(M=M)
+    if config.formulation == "osf":
+        tau_c, info_levels, new_state = _osf(safe_terms, safe_levels), (), state
+        qdd_fn = None
+    else:
+        tau_c, info_levels, new_state, qdd_fn = _hierarchy(
+            config, safe_terms, safe_levels, safe_bounds, state
+        )
+    fallback = fallback_torque(config, terms, bounds)
+    lo = jnp.minimum(safe_bounds.tau_min, safe_bounds.tau_max)
+    tau_clip = jnp.clip(tau_c, lo, safe_bounds.tau_max)
+    clip = jnp.max(jnp.abs(tau_clip - tau_c))
+    tau = jnp.where(ok, tau_clip, fallback)
+    qdd = jnp.linalg.solve(M, tau - safe_terms.h)
+    status = jnp.where(ok, OK, NON_FINITE_INPUT)
+    status |= jnp.where(clip > config.clip_tol, CLIPPED, OK)
+    for li in info_levels:
+        status |= jnp.where(li.status == qpsolve.SOLVED, OK, QP_NOT_SOLVED)
+        status |= jnp.where(li.status == qpsolve.PRIMAL_INFEASIBLE, INFEASIBLE, OK)
+    # Slack of every task level at the returned torque: w_k = b_k − A_k q̈.
+    info_levels = tuple(
+        li._replace(slack=r.b - r.A @ qdd) if k < len(levels) else li
+        for k, (li, r) in enumerate(zip(info_levels, (*safe_levels, None), strict=False))
+    )
+    del qdd_fn
+    # Bad input must not poison the warm start of the next step.
+    new_state = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new_state, _sanitize(state))
+    info = CascadeInfo(levels=info_levels, qdd=qdd, clip=clip, status=status.astype(jnp.int32))
+    return tau, info, new_state
+
+
+def _hierarchy(config, terms, levels, bounds, state):
+    n = terms.M.shape[0]
+    cho = jax.scipy.linalg.cho_factor(terms.M)
+    Minv = jax.scipy.linalg.cho_solve(cho, jnp.eye(n, dtype=terms.M.dtype))
+    Minv = 0.5 * (Minv + Minv.T)
+    lay = _layout(config, terms, bounds, Minv)
+    x = jnp.zeros(lay.n_x, terms.M.dtype)
+    pins = []  # rows kept by lower levels (normalized later)
+    infos, xs, ys = [], [], []
+    eq_mask = jnp.asarray(lay.rows_eq)
+    for k, rows in enumerate(levels):
+        G, c = lay.task(rows)
+        C, lo, hi = lay.rows_C, lay.rows_lo, lay.rows_hi
+        eqk = eq_mask
+        if config.slack_bounded(k):
+            # w = c − G x ∈ [w̲, w̄]  ⇔  c − w̄ ≤ G x ≤ c − w̲
+            C = jnp.concatenate([C, G])
+            lo = jnp.concatenate([lo, c - bounds.slack_max[k]])
+            hi = jnp.concatenate([hi, c - bounds.slack_min[k]])
+            eqk = jnp.concatenate([eqk, jnp.zeros(G.shape[0], bool)])
+        R = jnp.concatenate(pins) if pins else jnp.zeros((0, lay.n_x), x.dtype)
+        Z, n_free = _null_basis(R, lay.n_x, config.rank_tol)
+        x, sol = _reduced_solve(
+            G.T @ G, -G.T @ c, C, lo, hi, x, Z, state.x[k], state.y[k], config.qp
+        )
+        frozen = _frozen(config, sol.y, C @ x, lo, hi, eqk)
+        pins += [G, C * frozen[:, None]]
+        infos.append(_info(sol, frozen, n_free))
+        xs.append(x)
+        ys.append(sol.y)
+    R = jnp.concatenate(pins)
+    Z, n_free = _null_basis(R, lay.n_x, config.rank_tol)
+    C, lo, hi = lay.rows_C, lay.rows_lo, lay.rows_hi
+    reg_settings = config.reg_qp or config.qp
+    x, sol = _reduced_solve(lay.reg_P, lay.reg_q, C, lo, hi, x, Z, state.x[-1], state.y[-1],
+                            reg_settings)
+    frozen = _frozen(config, sol.y, C @ x, lo, hi, eq_mask)
+    infos.append(_info(sol, frozen, n_free))
+    xs.append(x)
+    ys.append(sol.y)
+    return lay.tau(x), tuple(infos), CascadeState(x=tuple(xs), y=tuple(ys)), lay.qdd
+
+
+def _frozen(config, y, Cx, lo, hi, eq):
+    """Bound rows whose multiplier is clearly non-zero and that are active: kept below."""
+    thr = config.freeze_tol * (1.0 + jnp.max(jnp.abs(y)))
+    tol_lo = config.active_tol * (1.0 + jnp.abs(jnp.where(jnp.isfinite(lo), lo, 0.0)))
+    tol_hi = config.active_tol * (1.0 + jnp.abs(jnp.where(jnp.isfinite(hi), hi, 0.0)))
+    at_lo = (y < -thr) & (Cx - lo <= tol_lo)
+    at_hi = (y > thr) & (hi - Cx <= tol_hi)
+    return ((at_lo | at_hi) & ~eq).astype(Cx.dtype)
+
+
+def _info(sol, frozen, n_free) -> LevelInfo:
+    return LevelInfo(
+        slack=jnp.zeros(0, sol.x.dtype),
+        prim_res=sol.prim_res,
+        dual_res=sol.dual_res,
+        status=sol.status.astype(jnp.int32),
+        n_active=jnp.sum(frozen).astype(jnp.int32),
+        n_free=n_free,
+    )
+
+
+def _pinv_psd(S: jax.Array, tol: float = 1e-12) -> jax.Array:
+    """Pseudo-inverse of a symmetric PSD matrix by eigendecomposition (relative cutoff)."""
+    lam, V = jnp.linalg.eigh(0.5 * (S + S.T))
+    keep = lam > tol * jnp.maximum(lam[-1], 1e-300)
+    inv = jnp.where(keep, 1.0 / jnp.where(keep, lam, 1.0), 0.0)
+    return (V * inv) @ V.T
+
+
+def _osf(terms: Terms, levels: Sequence[TaskRows]) -> jax.Array:
+    """Operational-space formulation with recursive dynamically consistent projection.
+
+    ``q̈ = Σ_k M⁻¹ Ã_kᵀ Λ̃_k (b_k − A_k q̈_{k−1})`` with ``Ã_k = A_k N_{k−1}``,
+    ``Λ̃_k = (Ã_k M⁻¹ Ã_kᵀ)⁺`` and ``N_k = N_{k−1} − M⁻¹ Ã_kᵀ Λ̃_k Ã_k`` — each level is the
+    least-squares solution in its null space with the kinetic-energy (M) metric as tie-break,
+    which is what rhqp computes with the ``"accel"`` regularization when no bound is active.
+    Returns the applied torque ``M q̈ + h``.
+    """
+    n = terms.M.shape[0]
+    cho = jax.scipy.linalg.cho_factor(terms.M)
+    Minv = jax.scipy.linalg.cho_solve(cho, jnp.eye(n, dtype=terms.M.dtype))
+    N = jnp.eye(n, dtype=terms.M.dtype)
+    qdd = jnp.zeros(n, terms.M.dtype)
+    for r in levels:
+        At = r.A @ N
+        MAt = Minv @ At.T
+        Lam = _pinv_psd(At @ MAt)
+        qdd = qdd + MAt @ (Lam @ (r.b - r.A @ qdd))
+        N = N - MAt @ Lam @ At
+    return terms.M @ qdd + terms.h

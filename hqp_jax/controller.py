@@ -1,0 +1,184 @@
+"""The recipe users call: tasks per priority level + cascade = one control step.
+
+A :class:`Controller` is static structure (which tasks sit at which level, the cascade
+configuration); everything numeric — targets, gains, limits, the warm start — is a traced
+pytree argument, so a gain sweep, a gradient or a new trajectory never recompiles::
+
+    ctrl = controller.paper_controller(robot, formulation="rhqp")
+    params = ctrl.default_params(terms)            # targets (hold pose), gains, bounds
+    state = ctrl.init_state()
+    tau, info, state = jax.jit(ctrl.control)(terms, params, state)
+
+``control(terms, params, state) -> (tau, info, state)`` is pure: it mutates nothing, and is
+jit-, vmap- and grad-able (see :mod:`hqp_jax.cascade` for the math).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hqp_jax import cascade, tasks
+from hqp_jax.dynamics import Terms
+from hqp_jax.robot import Robot
+
+Task = tasks.FrameTask | tasks.JointTask
+
+# The paper's gains (§4.2): kp = 100, kv = 5 on the end-effectors, kvj = 10 joint damping.
+PAPER_KP, PAPER_KV, PAPER_KVJ = 100.0, 5.0, 10.0
+DEFAULT_QDD_MAX = 200.0  # joint-acceleration bound used by default_params [rad/s² | m/s²]
+
+
+class Params(NamedTuple):
+    """Traced inputs of one control step.
+
+    Attributes:
+        targets: per level, per task: ``tasks.FrameTarget`` or ``tasks.JointTarget``.
+        gains: per level, per task: ``tasks.Gains``.
+        bounds: ``cascade.Bounds`` (torque, acceleration, slack limits; regularization weights).
+    """
+
+    targets: tuple
+    gains: tuple
+    bounds: cascade.Bounds
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Controller:
+    """Strict-priority torque controller for one robot.
+
+    Attributes:
+        robot: the static robot spec (frames, dofs, torque limits).
+        levels: tasks per priority level, level 1 first (a task is a ``tasks.FrameTask`` or a
+            ``tasks.JointTask``; several tasks in one level are stacked).
+        config: the cascade configuration (formulation, bound switches, solver settings).
+    """
+
+    robot: Robot
+    levels: tuple[tuple[Task, ...], ...]
+    config: cascade.CascadeConfig = cascade.CascadeConfig()
+
+    def __post_init__(self):
+        levels = tuple(tuple(lv) if isinstance(lv, Sequence) else (lv,) for lv in self.levels)
+        if not levels or any(not lv for lv in levels):
+            raise ValueError("levels must be a non-empty sequence of non-empty task tuples")
+        for k, lv in enumerate(levels):
+            for t in lv:
+                if isinstance(t, tasks.FrameTask):
+                    if t.frame >= self.robot.nf:
+                        raise ValueError(
+                            f"level {k + 1}: frame index {t.frame} out of range; the robot has "
+                            f"{self.robot.nf} task frames {self.robot.frame_names}"
+                        )
+                elif isinstance(t, tasks.JointTask):
+                    if max(t.dofs) >= self.robot.nv:
+                        raise ValueError(
+                            f"level {k + 1}: dofs {t.dofs} out of range for nv = {self.robot.nv}"
+                        )
+                else:
+                    raise TypeError(f"level {k + 1}: not a FrameTask or JointTask: {t!r}")
+        if not isinstance(self.config, cascade.CascadeConfig):
+            raise TypeError(f"config must be a CascadeConfig, got {type(self.config).__name__}")
+        if not isinstance(self.config.slack_bounds, bool) and len(self.config.slack_bounds) != len(
+            levels
+        ):
+            raise ValueError("config.slack_bounds must have one entry per level")
+        object.__setattr__(self, "levels", levels)
+
+    @property
+    def task_dims(self) -> tuple[int, ...]:
+        """Rows per level, m_k."""
+        return tuple(sum(t.m for t in lv) for lv in self.levels)
+
+    def init_state(self) -> cascade.CascadeState:
+        """Zero warm start."""
+        return cascade.init_state(self.config, self.robot.nv, self.task_dims)
+
+    def default_bounds(self, qdd_max: float = DEFAULT_QDD_MAX) -> cascade.Bounds:
+        """The robot's torque limits, ``±qdd_max`` acceleration limits, unit weights."""
+        nv = self.robot.nv
+        slack = tuple(
+            jnp.full(m, jnp.inf) if self.config.slack_bounded(k) else jnp.zeros(0)
+            for k, m in enumerate(self.task_dims)
+        )
+        return cascade.Bounds(
+            tau_min=jnp.asarray(self.robot.tau_min),
+            tau_max=jnp.asarray(self.robot.tau_max),
+            qdd_min=jnp.full(nv, -qdd_max),
+            qdd_max=jnp.full(nv, qdd_max),
+            reg_weight=jnp.ones(nv),
+            slack_min=tuple(-s for s in slack),
+            slack_max=slack,
+        )
+
+    def default_params(
+        self,
+        terms: Terms,
+        kp: float = PAPER_KP,
+        kv: float = PAPER_KV,
+        kpj: float = 0.0,
+        kvj: float = PAPER_KVJ,
+    ) -> Params:
+        """Regulation params: frames hold their current pose, joints hold their current
+        position (pure damping when ``kpj = 0``), the paper's gains, the robot's limits."""
+        targets, gains = [], []
+        for lv in self.levels:
+            tl, gl = [], []
+            for t in lv:
+                if isinstance(t, tasks.FrameTask):
+                    tl.append(tasks.hold_target(terms, t.frame))
+                    gl.append(tasks.Gains(kp=jnp.asarray(kp), kv=jnp.asarray(kv)))
+                else:
+                    idx = np.asarray(t.dofs)
+                    z = jnp.zeros(t.m, terms.qd.dtype)
+                    tl.append(tasks.JointTarget(q=jnp.asarray(terms.q)[idx], qd=z, qdd=z))
+                    gl.append(tasks.Gains(kp=jnp.asarray(kpj), kv=jnp.asarray(kvj)))
+            targets.append(tuple(tl))
+            gains.append(tuple(gl))
+        return Params(targets=tuple(targets), gains=tuple(gains), bounds=self.default_bounds())
+
+    def rows(self, terms: Terms, params: Params) -> list[tasks.TaskRows]:
+        """Task rows of every level at ``terms`` (eqs. 21–23)."""
+        out = []
+        for lv, tl, gl in zip(self.levels, params.targets, params.gains, strict=True):
+            blocks = []
+            for t, target, g in zip(lv, tl, gl, strict=True):
+                if isinstance(t, tasks.FrameTask):
+                    blocks.append(tasks.frame_rows(t, terms, target, g))
+                else:
+                    blocks.append(tasks.joint_rows(t, terms, target, g))
+            out.append(tasks.stack(blocks))
+        return out
+
+    def control(
+        self, terms: Terms, params: Params, state: cascade.CascadeState | None = None
+    ) -> tuple[jax.Array, cascade.CascadeInfo, cascade.CascadeState]:
+        """One control step: ``(τ, info, new_state)``; see :func:`hqp_jax.cascade.solve`."""
+        return cascade.solve(self.config, terms, self.rows(terms, params), params.bounds, state)
+
+
+def paper_levels(robot: Robot, nullspace_joints: Sequence[str] | None = None) -> tuple:
+    """The paper's hierarchy: level 1 = 6-D pose of every task frame; level 2 = joint damping on
+    all joints (eq. 22) or, with ``nullspace_joints``, a posture PD on those joints (eq. 23)."""
+    level1 = tuple(tasks.FrameTask(frame=i, name=n) for i, n in enumerate(robot.frame_names))
+    if nullspace_joints is None:
+        level2 = (tasks.JointTask(dofs=tuple(range(robot.nv)), name="joint_damping"),)
+    else:
+        level2 = (tasks.JointTask(dofs=robot.dofs(nullspace_joints), name="posture"),)
+    return (level1, level2)
+
+
+def paper_controller(
+    robot: Robot,
+    formulation: str = "rhqp",
+    nullspace_joints: Sequence[str] | None = None,
+    **config,
+) -> Controller:
+    """A :class:`Controller` with the paper's two levels (see :func:`paper_levels`)."""
+    cfg = cascade.CascadeConfig(formulation=formulation, **config)
+    return Controller(robot=robot, levels=paper_levels(robot, nullspace_joints), config=cfg)
