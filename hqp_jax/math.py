@@ -29,6 +29,7 @@ __all__ = [
     "quat_to_mat",
     "skew",
     "so3_exp",
+    "so3_left_jacobian",
     "so3_log",
     "vee",
 ]
@@ -110,6 +111,31 @@ def so3_exp(phi: Array) -> Array:
     return eye + A * K + B * (K @ K)
 
 
+def so3_left_jacobian(phi: Array) -> Array:
+    """Left Jacobian of SO(3): ``d/dt exp(phi) = [J_l(phi) dphi/dt]_x exp(phi)``.
+
+    ``J_l = I + B [phi]_x + C [phi]_x^2`` with ``B = (1 - cos t)/t^2 = sinc(t/2)^2 / 2`` and
+    ``C = (t - sin t)/t^3 = (1 - sinc t)/t^2``, ``t = |phi|``; ``C`` uses its Taylor series
+    ``1/6 - t^2/120 + t^4/5040 - t^6/362880`` for small ``t``. So for ``R(t) = exp(phi(t)) R0``
+    the world angular velocity is ``omega = J_l(phi) dphi/dt``.
+
+    Args:
+      phi: ``(..., 3)`` rotation vector [rad].
+
+    Returns:
+      ``(..., 3, 3)`` matrix (``I`` at ``phi = 0``; singular at ``|phi| = 2 pi k``, ``k >= 1``).
+    """
+    phi = jnp.asarray(phi)
+    t2 = jnp.sum(phi * phi, axis=-1)
+    small = t2 < _SINC_SMALL_SQ
+    t2_safe = jnp.where(small, jnp.ones_like(t2), t2)
+    taylor = 1.0 / 6.0 + t2 * (-1.0 / 120.0 + t2 * (1.0 / 5040.0 - t2 / 362880.0))
+    C = jnp.where(small, taylor, (1.0 - _sinc_sq(t2_safe)) / t2_safe)[..., None, None]
+    B = 0.5 * (_sinc_sq(0.25 * t2) ** 2)[..., None, None]
+    K = skew(phi)
+    return jnp.eye(3, dtype=phi.dtype) + B * K + C * (K @ K)
+
+
 def quat_to_mat(q: Array) -> Array:
     """Quaternion ``(w, x, y, z)`` -> rotation matrix (MuJoCo ``mju_quat2Mat``).
 
@@ -165,8 +191,9 @@ def mat_to_quat(R: Array) -> Array:
         jnp.stack([(r10 - r01) / s[3], (r02 + r20) / s[3], (r12 + r21) / s[3], 0.25 * s[3]], -1),
     ]
     kk = k[..., None]
-    q = jnp.where(kk == 0, cands[0], jnp.where(kk == 1, cands[1], jnp.where(kk == 2, cands[2],
-                                                                               cands[3])))
+    q = jnp.where(
+        kk == 0, cands[0], jnp.where(kk == 1, cands[1], jnp.where(kk == 2, cands[2], cands[3]))
+    )
     # Re-normalise: absorbs round-off of a slightly non-orthonormal R; |q| >= 1/2 here.
     q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
     return jnp.where(q[..., :1] < 0, -q, q)
@@ -228,8 +255,9 @@ def so3_log(R: Array) -> Array:
     # unselected branch never divides by zero at angle pi.
     w_safe = jnp.where(small, w, jnp.ones_like(w))
     x = n2 / (w_safe * w_safe)
-    taylor = (2.0 / w_safe) * (1.0 + x * (-1.0 / 3.0 + x * (1.0 / 5.0 + x * (-1.0 / 7.0
-                                                                              + x / 9.0))))
+    taylor = (2.0 / w_safe) * (
+        1.0 + x * (-1.0 / 3.0 + x * (1.0 / 5.0 + x * (-1.0 / 7.0 + x / 9.0)))
+    )
     f = jnp.where(small, taylor, 2.0 * jnp.arctan2(n, w) / n)
     return f[..., None] * v
 

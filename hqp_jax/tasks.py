@@ -195,9 +195,7 @@ def frame_rows(task: FrameTask, terms: Any, target: FrameTarget, gains: Gains) -
     """
     f = task.frame
     idx = np.asarray(task.rows)
-    e = jnp.concatenate(
-        [target.pos - terms.pos[f], orientation_error(target.rot, terms.rot[f])]
-    )
+    e = jnp.concatenate([target.pos - terms.pos[f], orientation_error(target.rot, terms.rot[f])])
     ev = target.vel - terms.vel[f]
     xdd_d = target.acc[idx] + gains.kp * e[idx] + gains.kv * ev[idx]
     return TaskRows(A=terms.J[f][idx], b=xdd_d - terms.Jdqd[f][idx])

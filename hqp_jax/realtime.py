@@ -1,0 +1,152 @@
+"""CPU single-instance path for a 1 kHz real-time loop.
+
+C MuJoCo computes the dynamics terms (~10–20 µs), one ahead-of-time compiled cascade (float64,
+``jit(...).lower(...).compile()``) computes the torque, and the warm start stays on the device
+between calls. Per step the only Python work is copying the state into one preallocated buffer
+and the torque out::
+
+    rt = RealtimeController(ctrl, params, params_fn=None)   # compiles once
+    for each tick:
+        tau = rt.step(data)          # data: mujoco.MjData with the measured qpos, qvel
+        data.ctrl[:] = robot.ctrl_from_tau(tau)
+
+``params_fn(params, t) -> Params`` (optional) evaluates time-varying references (e.g. the
+tracking splines of :mod:`hqp_jax.scenarios`) *inside* the compiled function, so the per-step
+input stays a single array ``(terms, t)``. New gains / targets / limits are set with
+:meth:`RealtimeController.set_params` without recompiling.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+from hqp_jax import cascade, dynamics
+from hqp_jax.controller import Controller, Params
+
+ParamsFn = Callable[[Params, jax.Array], Params]
+
+
+class StepInfo:
+    """Diagnostics of the last step (numpy, filled in place): status bits, safety clip,
+    per-level slack norms and primal residuals."""
+
+    def __init__(self, n_levels: int):
+        self.status = 0
+        self.clip = 0.0
+        self.slack_norm = np.zeros(n_levels)
+        self.prim_res = np.zeros(n_levels + 1)
+
+
+class RealtimeController:
+    """AOT-compiled single-instance controller fed by C MuJoCo terms.
+
+    Args:
+        ctrl: the controller (its config picks rhqp / hqp / osf).
+        params: initial params (targets, gains, bounds) — a template for shapes and dtypes.
+        params_fn: optional ``(params, t) -> Params`` evaluated inside the compiled step.
+        dtype: float dtype of the compiled cascade (float64 needs ``jax_enable_x64``).
+    """
+
+    def __init__(
+        self,
+        ctrl: Controller,
+        params: Params,
+        params_fn: ParamsFn | None = None,
+        dtype=jnp.float64,
+    ):
+        if dtype == jnp.float64 and not jax.config.jax_enable_x64:
+            raise ValueError("float64 needs jax.config.update('jax_enable_x64', True) first")
+        self.ctrl = ctrl
+        self.robot = ctrl.robot
+        self.dtype = dtype
+        self._buf = dynamics.TermsBuffer(self.robot)
+        r = self.robot
+        nv, nq, nf = r.nv, r.nq, r.nf
+        # Layout of the per-step input vector: q, qd, M, h, J, Jdqd, pos, rot, vel, t.
+        shapes = [(nq,), (nv,), (nv, nv), (nv,), (nf, 6, nv), (nf, 6), (nf, 3), (nf, 3, 3),
+                  (nf, 6), ()]
+        sizes = [int(np.prod(s)) for s in shapes]
+        self._offsets = np.concatenate([[0], np.cumsum(sizes)])
+        self._shapes = shapes
+        self._x = np.zeros(self._offsets[-1])
+        p_flat, self._unravel_p = ravel_pytree(jax.tree.map(lambda a: jnp.asarray(a, dtype),
+                                                            params))
+        s_flat, self._unravel_s = ravel_pytree(jax.tree.map(lambda a: jnp.asarray(a, dtype),
+                                                            ctrl.init_state()))
+        self._params_fn = params_fn
+        self.n_levels = len(ctrl.levels)
+        self.info = StepInfo(self.n_levels)
+
+        offs, shp = self._offsets, shapes
+
+        def flat_step(x, p, s):
+            parts = [x[offs[i]:offs[i + 1]].reshape(shp[i]) for i in range(len(shp))]
+            terms = dynamics.Terms(*parts[:9])
+            t = parts[9]
+            prm = self._unravel_p(p)
+            if self._params_fn is not None:
+                prm = self._params_fn(prm, t)
+            tau, info, state = ctrl.control(terms, prm, self._unravel_s(s))
+            slack = jnp.stack([jnp.linalg.norm(lv.slack) for lv in info.levels[: self.n_levels]]) \
+                if info.levels else jnp.zeros(self.n_levels, dtype)
+            prim = jnp.stack([lv.prim_res for lv in info.levels]) if info.levels else \
+                jnp.zeros(self.n_levels + 1, dtype)
+            diag = jnp.concatenate([jnp.stack([info.status.astype(dtype), info.clip]), slack,
+                                    prim.astype(dtype)])
+            return tau, ravel_pytree(state)[0], diag
+
+        x0 = jnp.asarray(self._x, dtype)
+        t0 = time.perf_counter()
+        self._compiled = jax.jit(flat_step).lower(x0, p_flat, s_flat).compile()
+        self.compile_s = time.perf_counter() - t0
+        self._p = p_flat
+        self._s0 = s_flat
+        self._s = s_flat
+
+    def set_params(self, params: Params) -> None:
+        """Replace targets / gains / bounds (same structure; no recompilation)."""
+        flat, _ = ravel_pytree(jax.tree.map(lambda a: jnp.asarray(a, self.dtype), params))
+        if flat.shape != self._p.shape:
+            raise ValueError(f"params have {flat.shape[0]} numbers, expected {self._p.shape[0]}")
+        self._p = flat
+
+    def reset(self) -> None:
+        """Forget the warm start."""
+        self._s = self._s0
+
+    def pack(self, data: mujoco.MjData, t: float | None = None) -> np.ndarray:
+        """Compute C MuJoCo terms of ``data`` and copy them into the input buffer."""
+        terms = dynamics.mujoco_terms(self.robot, data, self._buf)
+        x, o = self._x, self._offsets
+        for i, a in enumerate(terms):
+            x[o[i]:o[i + 1]] = a.ravel()
+        x[-1] = data.time if t is None else t
+        return x
+
+    def solve(self, x: np.ndarray) -> np.ndarray:
+        """Run the compiled cascade on a packed input; returns τ (nv,) as numpy."""
+        tau, self._s, diag = self._compiled(x, self._p, self._s)
+        tau = np.asarray(tau)
+        d = np.asarray(diag)
+        info = self.info
+        info.status, info.clip = int(d[0]), float(d[1])
+        k = self.n_levels
+        info.slack_norm[:] = d[2:2 + k]
+        info.prim_res[:] = d[2 + k:]
+        return tau
+
+    def step(self, data: mujoco.MjData, t: float | None = None) -> np.ndarray:
+        """Full control step: state in (``data.qpos``, ``data.qvel``) → torque out (nv,)."""
+        return self.solve(self.pack(data, t))
+
+
+def status_ok(status: int) -> bool:
+    """True when a step's status has no bit set other than none."""
+    return status == cascade.OK
