@@ -176,12 +176,18 @@ class TermsBuffer:
         self.vel = np.zeros((nf, 6))
 
 
-def mujoco_terms(robot: Robot, data: mujoco.MjData, buf: TermsBuffer | None = None) -> Terms:
+def mujoco_terms(
+    robot: Robot, data: mujoco.MjData, buf: TermsBuffer | None = None, passive: bool = False
+) -> Terms:
     """:class:`Terms` of ``data``'s (qpos, qvel) through C MuJoCo (numpy arrays, float64).
 
     Runs only the stages needed (``mj_kinematics``, ``mj_comPos``, ``mj_makeM``, ``mj_comVel``,
     ``mj_rne``); ``data`` is modified in those fields. Passing a ``buf`` reuses its arrays (the
     returned arrays are then views of the buffer: copy them to keep them across calls).
+
+    With ``passive=True`` the model's known passive forces (joint damping, springs;
+    ``mj_passive``) are compensated too: ``h = qfrc_bias − qfrc_passive``. The default is the
+    rigid-body bias only, as in the paper (its RBDL model knows no friction).
     """
     m = robot.model
     buf = TermsBuffer(robot) if buf is None else buf
@@ -190,6 +196,9 @@ def mujoco_terms(robot: Robot, data: mujoco.MjData, buf: TermsBuffer | None = No
     mujoco.mj_makeM(m, data)
     mujoco.mj_comVel(m, data)
     mujoco.mj_rne(m, data, 0, buf.h)
+    if passive:
+        mujoco.mj_passive(m, data)
+        buf.h -= data.qfrc_passive
     mujoco.mj_fullM(m, data, buf.M)
     for f, (site, body) in enumerate(zip(robot.frame_sites, robot.frame_bodies, strict=True)):
         J, Jd = buf.J[f], buf.Jd[f]

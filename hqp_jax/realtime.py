@@ -49,23 +49,28 @@ class RealtimeController:
 
     Args:
         ctrl: the controller (its config picks rhqp / hqp / osf).
-        params: initial params (targets, gains, bounds) — a template for shapes and dtypes.
+        params: initial params — a :class:`Params`, or any pytree that ``params_fn`` maps to
+            one (e.g. ``(Params, scenarios.Tracking)``); a template for shapes and dtypes.
         params_fn: optional ``(params, t) -> Params`` evaluated inside the compiled step.
         dtype: float dtype of the compiled cascade (float64 needs ``jax_enable_x64``).
+        passive: also compensate the model's passive joint forces (see
+            :func:`hqp_jax.dynamics.mujoco_terms`).
     """
 
     def __init__(
         self,
         ctrl: Controller,
-        params: Params,
+        params,
         params_fn: ParamsFn | None = None,
         dtype=jnp.float64,
+        passive: bool = False,
     ):
         if dtype == jnp.float64 and not jax.config.jax_enable_x64:
             raise ValueError("float64 needs jax.config.update('jax_enable_x64', True) first")
         self.ctrl = ctrl
         self.robot = ctrl.robot
         self.dtype = dtype
+        self.passive = passive
         self._buf = dynamics.TermsBuffer(self.robot)
         r = self.robot
         nv, nq, nf = r.nv, r.nq, r.nf
@@ -110,7 +115,7 @@ class RealtimeController:
         self._s0 = s_flat
         self._s = s_flat
 
-    def set_params(self, params: Params) -> None:
+    def set_params(self, params) -> None:
         """Replace targets / gains / bounds (same structure; no recompilation)."""
         flat, _ = ravel_pytree(jax.tree.map(lambda a: jnp.asarray(a, self.dtype), params))
         if flat.shape != self._p.shape:
@@ -123,7 +128,7 @@ class RealtimeController:
 
     def pack(self, data: mujoco.MjData, t: float | None = None) -> np.ndarray:
         """Compute C MuJoCo terms of ``data`` and copy them into the input buffer."""
-        terms = dynamics.mujoco_terms(self.robot, data, self._buf)
+        terms = dynamics.mujoco_terms(self.robot, data, self._buf, self.passive)
         x, o = self._x, self._offsets
         for i, a in enumerate(terms):
             x[o[i]:o[i + 1]] = a.ravel()
