@@ -1,0 +1,655 @@
+"""Batched MJX rollouts of the strict-priority controller: scan over time, vmap over envs.
+
+One control step per physics step (the model's ``timestep``, 1 kHz for the dual arm)::
+
+    smooth stages once (fwd_position, sensor_pos, fwd_velocity, sensor_vel)
+      → Terms (M, h, J, J̇q̇, frame poses; dynamics.terms_from_mjx_data)
+      → τ = controller(terms, params(t), warm start)           (paper eqs. 13–20 / 3–10)
+      → ctrl = τ[act_dof] / gear
+      → finish the step (fwd_actuation, fwd_acceleration, constraint solve, sensor_acc,
+        integrator) — exactly the tail of ``mjx.step``, so the trajectory equals
+        ``terms = smooth_stages(d); ctrl = f(terms); d = mjx.step(d)`` (tested to 1e-9)
+        while the kinematics run once per step instead of twice.
+
+Everything numeric is traced, per env: the initial state, the gains ``(kp, kv, kvj)``, the
+tracking reference (a :class:`hqp_jax.scenarios.Tracking`) and optionally the body masses (a
+payload on the hands: ``mx.replace(body_mass=...)`` inside the vmapped function). So one
+compiled function serves a whole gain sweep.
+
+* :func:`rollout` — one env, generic: ``params`` is a ``controller.Params`` or a function
+  ``t -> Params``; designed to be ``vmap``-ped.
+* :func:`env_rollout` — one env from an :class:`EnvInputs` record (gains, reference, masses).
+* :func:`batched_rollout` — a batch of :class:`EnvInputs` (leading axis B), in chunks
+  (``lax.map`` over chunks on the device, or a host loop over chunks with one compiled function),
+  optionally sharded over all visible devices (``shard_map`` on the batch axis).
+
+Per-env :class:`Metrics` (tracking error per arm in mm, torque saturation, solver health,
+non-finite state) are accumulated in the scan carry, so they cost no trace memory; per-step
+traces are returned only for the names asked for (:data:`TRACE_NAMES`).
+
+Dtype follows ``jax_enable_x64`` (float32 by default — the GPU setting; tests run float64).
+On XLA:CPU keep batches of MJX chunked to ≤ 64 envs (``../shared/DESIGN.md`` §5: a batched
+``mjx.step`` at batch ≥ 256 hangs on a 2-core host); ``batched_rollout`` does that by default
+on CPU.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from mujoco import mjx
+
+from hqp_jax import cascade, scenarios, tasks
+from hqp_jax.controller import Controller, Params
+from hqp_jax.dynamics import Terms, terms_from_mjx_data
+from hqp_jax.trace import Trace
+
+# Per-step quantities a rollout can record (shapes per env, T = steps):
+TRACE_NAMES = (
+    "t",  # (T,) time of the control step [s]
+    "qpos",  # (T, nq) state at the control step
+    "qvel",  # (T, nv)
+    "tau",  # (T, nv) applied torque [N m | N]
+    "ee_pos",  # (T, nf, 3) task-frame positions [m]
+    "ee_rot",  # (T, nf, 3, 3)
+    "ee_pos_des",  # (T, nf, 3) desired positions (level-1 frame targets) [m]
+    "ee_rot_des",  # (T, nf, 3, 3)
+    "ee_err",  # (T, nf) position error norm [m]
+    "status",  # (T,) int32 cascade status bits
+    "prim_res",  # (T, K + 1) ADMM primal residual per QP
+    "slack_norm",  # (T, K) ‖w_k‖ per task level
+)
+
+SAT_FRACTION = 0.999  # |τ| ≥ 0.999 · limit counts as saturated
+
+
+class Metrics(NamedTuple):
+    """Per-env summary of one rollout (add a leading batch axis when batched).
+
+    Attributes:
+        rms_err: (nf,) RMS over steps of the frame position error ‖p − p_d‖ [mm].
+        max_err: (nf,) max over steps of the same [mm].
+        sat_frac: () fraction of (step, joint) entries with the torque at a limit
+            (``τ ≥ 0.999 τ̄`` or ``τ ≤ 0.999 τ̲`` for the usual τ̲ < 0 < τ̄).
+        max_prim_res: () max over steps and QPs of the ADMM primal residual.
+        n_not_solved: () int32, steps whose status has the ``QP_NOT_SOLVED`` bit.
+        n_nonfinite_input: () int32, steps whose status has the ``NON_FINITE_INPUT`` bit
+            (the cascade returned its fallback torque).
+        nonfinite: () bool, a NaN/inf appeared in the state (qpos, qvel) at any step.
+    """
+
+    rms_err: jax.Array
+    max_err: jax.Array
+    sat_frac: jax.Array
+    max_prim_res: jax.Array
+    n_not_solved: jax.Array
+    n_nonfinite_input: jax.Array
+    nonfinite: jax.Array
+
+
+class Rollout(NamedTuple):
+    """Result of a rollout (leading batch axis when batched).
+
+    Attributes:
+        traces: dict name → (T, ...) per-step arrays, the names asked for.
+        metrics: :class:`Metrics`.
+        qpos, qvel: (nq,), (nv,) the final state (after the last step).
+    """
+
+    traces: dict
+    metrics: Metrics
+    qpos: jax.Array
+    qvel: jax.Array
+
+
+class EnvInputs(NamedTuple):
+    """Traced per-env inputs of :func:`env_rollout` (stack for a batch: leading axis B).
+
+    Attributes:
+        qpos0: (nq,) initial joint positions.
+        qvel0: (nv,) initial joint velocities.
+        kp, kv: () end-effector pose gains of level 1 [1/s², 1/s] (paper: 100, 5).
+        kvj: () joint damping gain of level 2 [1/s] (paper: 10).
+        ref: per-env ``scenarios.Tracking`` or ``None`` (then the ``ref`` argument of
+            :func:`env_rollout` / :func:`batched_rollout`, shared by all envs, is used; with
+            neither, the frames hold their initial pose).
+        body_mass: (nbody,) body masses overriding the model's [kg], or ``None``.
+    """
+
+    qpos0: jax.Array
+    qvel0: jax.Array
+    kp: jax.Array
+    kv: jax.Array
+    kvj: jax.Array
+    ref: scenarios.Tracking | None = None
+    body_mass: jax.Array | None = None
+
+
+# ---------------------------------------------------------------------------------------------
+# One physics step, split around the controller
+
+
+def smooth(mx: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """The position and velocity stages of ``mjx.forward`` (everything before actuation).
+
+    Fills everything :func:`hqp_jax.dynamics.terms_from_mjx_data` reads (kinematics, COM,
+    CRB inertia, ``cdof_dot``, ``qfrc_bias``) plus what the rest of the step needs
+    (constraint rows, passive forces, sensors). ``ctrl`` is not read.
+    """
+    d = mjx.fwd_position(mx, d)
+    d = mjx.sensor_pos(mx, d)
+    d = mjx.fwd_velocity(mx, d)
+    return mjx.sensor_vel(mx, d)
+
+
+def finish_step(mx: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """The rest of ``mjx.step`` after :func:`smooth` with ``d.ctrl`` set.
+
+    Mirrors ``mujoco/mjx/_src/forward.py`` (``forward`` after ``sensor_vel``, then the
+    integrator chosen in ``step``), so ``finish_step(smooth(d)) == mjx.step(d)``.
+    """
+    d = mjx.fwd_actuation(mx, d)
+    d = mjx.fwd_acceleration(mx, d)
+    if d._impl.efc_J.size == 0:  # static: no constraint rows in this model
+        d = d.replace(qacc=d.qacc_smooth)
+    else:
+        d = mjx.solve(mx, d)
+        d = mjx.sensor_acc(mx, d)
+    integrator = mx.opt.integrator
+    if integrator == mjx.IntegratorType.EULER:
+        return mjx.euler(mx, d)
+    if integrator == mjx.IntegratorType.RK4:
+        return mjx.rungekutta4(mx, d)
+    if integrator == mjx.IntegratorType.IMPLICITFAST:
+        return mjx.implicit(mx, d)
+    raise NotImplementedError(f"integrator {integrator} is not supported by MJX")
+
+
+def controlled_step(ctrl: Controller, mx: mjx.Model, d: mjx.Data, policy):
+    """One physics step with a torque policy evaluated on the step's own smooth stages.
+
+    Args:
+        ctrl: the controller (only its robot's actuator map ``act_dof``, ``gear`` is used).
+        mx: MJX model.
+        d: data with the state (qpos, qvel, warm starts) at the start of the step.
+        policy: ``d_smooth -> (tau (nv,), aux)``, called on ``smooth(mx, d)``.
+
+    Returns:
+        ``(d_next, d_smooth, tau, aux)``: the data after the step, the data after the smooth
+        stages (the state the torque was computed at), the torque and the policy's aux.
+        ``d_next`` equals ``mjx.step(mx, d.replace(ctrl=tau[act_dof] / gear))``.
+    """
+    d_s = smooth(mx, d)
+    tau, aux = policy(d_s)
+    d_next = finish_step(mx, d_s.replace(ctrl=ctrl_from_tau(ctrl, tau)))
+    return d_next, d_s, tau, aux
+
+
+def ctrl_from_tau(ctrl: Controller, tau: jax.Array) -> jax.Array:
+    """Actuator controls (nu,) applying the joint torque ``tau`` (nv,): τ[act_dof] / gear."""
+    robot = ctrl.robot
+    return tau[np.asarray(robot.act_dof)] / jnp.asarray(robot.gear, tau.dtype)
+
+
+# ---------------------------------------------------------------------------------------------
+# Params helpers
+
+
+def with_gains(ctrl: Controller, params: Params, kp, kv, kvj, kpj=None) -> Params:
+    """``params`` with every frame task's gains set to ``(kp, kv)`` and every joint task's to
+    ``(kpj, kvj)`` (``kpj=None`` keeps the joint stiffness of ``params``)."""
+    gains = []
+    for lv, gl in zip(ctrl.levels, params.gains, strict=True):
+        new = []
+        for task, g in zip(lv, gl, strict=True):
+            if isinstance(task, tasks.FrameTask):
+                new.append(tasks.Gains(kp=jnp.asarray(kp), kv=jnp.asarray(kv)))
+            else:
+                new.append(tasks.Gains(kp=g.kp if kpj is None else jnp.asarray(kpj),
+                                       kv=jnp.asarray(kvj)))
+        gains.append(tuple(new))
+    return params._replace(gains=tuple(gains))
+
+
+def _desired_frames(ctrl: Controller, params: Params, terms: Terms) -> tuple[jax.Array, ...]:
+    """(nf, 3) desired positions and (nf, 3, 3) orientations from the frame-task targets.
+
+    A frame without a frame task is 'desired' where it is (zero error).
+    """
+    pos = [terms.pos[i] for i in range(ctrl.robot.nf)]
+    rot = [terms.rot[i] for i in range(ctrl.robot.nf)]
+    for lv, tl in zip(ctrl.levels, params.targets, strict=True):
+        for task, target in zip(lv, tl, strict=True):
+            if isinstance(task, tasks.FrameTask):
+                pos[task.frame] = target.pos
+                rot[task.frame] = target.rot
+    return jnp.stack(pos), jnp.stack(rot)
+
+
+# ---------------------------------------------------------------------------------------------
+# One env
+
+
+def rollout(
+    ctrl: Controller,
+    mx: mjx.Model,
+    qpos0: jax.Array,
+    qvel0: jax.Array,
+    params: Params | Callable[[jax.Array], Params],
+    steps: int,
+    traces: tuple[str, ...] = (),
+    state0: cascade.CascadeState | None = None,
+    d0: mjx.Data | None = None,
+) -> Rollout:
+    """Simulate one env for ``steps`` physics steps with the controller in the loop.
+
+    Step k at time ``t_k = k · dt``: the state ``(q_k, q̇_k)`` gives ``Terms``, the controller
+    returns ``τ_k`` for ``params(t_k)``, and MJX integrates one step with ``ctrl = τ_k / gear``.
+    The cascade's warm start is carried across steps.
+
+    Args:
+        ctrl: the controller (static).
+        mx: the MJX model (may carry traced fields, e.g. ``mx.replace(body_mass=m)``).
+        qpos0, qvel0: (nq,), (nv,) initial state.
+        params: ``controller.Params`` (constant) or a function ``t -> Params`` of the traced
+            time [s] (e.g. a tracking reference, see :func:`tracking_params_fn`).
+        steps: number of steps (Python int).
+        traces: names from :data:`TRACE_NAMES` to record per step.
+        state0: initial warm start (default zeros).
+        d0: MJX data template (default ``mjx.make_data(mx)``).
+
+    Returns:
+        :class:`Rollout` with ``traces[name]`` of shape (steps, ...), :class:`Metrics`, and the
+        final state.
+    """
+    unknown = set(traces) - set(TRACE_NAMES)
+    if unknown:
+        raise ValueError(f"unknown trace names {sorted(unknown)}; available: {TRACE_NAMES}")
+    steps = int(steps)
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    params_fn = params if callable(params) else (lambda t, p=params: p)
+    d0 = mjx.make_data(mx) if d0 is None else d0
+    dtype = d0.qpos.dtype
+    d0 = d0.replace(qpos=jnp.asarray(qpos0, dtype), qvel=jnp.asarray(qvel0, dtype))
+    state0 = ctrl.init_state() if state0 is None else state0
+    state0 = jax.tree.map(lambda x: jnp.asarray(x, dtype), state0)
+    dt = jnp.asarray(mx.opt.timestep, dtype)
+    nf, nv = ctrl.robot.nf, ctrl.robot.nv
+    not_solved = jnp.int32(cascade.QP_NOT_SOLVED)
+    nonfinite_in = jnp.int32(cascade.NON_FINITE_INPUT)
+
+    acc0 = (
+        jnp.zeros(nf, dtype),  # Σ err²
+        jnp.zeros(nf, dtype),  # max err
+        jnp.zeros((), jnp.int32),  # saturated entries
+        jnp.zeros((), dtype),  # max prim res
+        jnp.zeros((), jnp.int32),  # QP_NOT_SOLVED steps
+        jnp.zeros((), jnp.int32),  # NON_FINITE_INPUT steps
+        jnp.zeros((), bool),  # non-finite state seen
+    )
+
+    def body(carry, k):
+        d, cstate, acc = carry
+        t = k.astype(dtype) * dt
+        p = params_fn(t)
+
+        def policy(d_s):
+            terms = terms_from_mjx_data(ctrl.robot, mx, d_s)
+            tau, info, new_state = ctrl.control(terms, p, cstate)
+            return tau, (terms, info, new_state)
+
+        d_next, d, tau, (terms, info, cstate) = controlled_step(ctrl, mx, d, policy)
+
+        pos_des, rot_des = _desired_frames(ctrl, p, terms)
+        err = jnp.linalg.norm(terms.pos - pos_des, axis=-1)  # (nf,)
+        prim = jnp.stack([li.prim_res for li in info.levels]) if info.levels else jnp.zeros(1)
+        lo, hi = p.bounds.tau_min, p.bounds.tau_max
+        sat = (tau >= SAT_FRACTION * hi) & jnp.isfinite(hi)
+        sat |= (tau <= SAT_FRACTION * lo) & jnp.isfinite(lo)
+        status = info.status
+        finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
+        s_err, m_err, n_sat, m_prim, n_ns, n_nf, bad = acc
+        acc = (
+            s_err + err**2,
+            jnp.maximum(m_err, err),
+            n_sat + jnp.sum(sat).astype(jnp.int32),
+            jnp.maximum(m_prim, jnp.max(prim).astype(dtype)),
+            n_ns + ((status & not_solved) != 0).astype(jnp.int32),
+            n_nf + ((status & nonfinite_in) != 0).astype(jnp.int32),
+            bad | ~finite,
+        )
+        rec = {}
+        for name in traces:
+            if name == "t":
+                rec[name] = t
+            elif name == "qpos":
+                rec[name] = d.qpos
+            elif name == "qvel":
+                rec[name] = d.qvel
+            elif name == "tau":
+                rec[name] = tau
+            elif name == "ee_pos":
+                rec[name] = terms.pos
+            elif name == "ee_rot":
+                rec[name] = terms.rot
+            elif name == "ee_pos_des":
+                rec[name] = pos_des
+            elif name == "ee_rot_des":
+                rec[name] = rot_des
+            elif name == "ee_err":
+                rec[name] = err
+            elif name == "status":
+                rec[name] = status
+            elif name == "prim_res":
+                rec[name] = prim.astype(dtype)
+            elif name == "slack_norm":
+                k_task = len(ctrl.levels)
+                rec[name] = jnp.stack(
+                    [jnp.linalg.norm(li.slack) for li in info.levels[:k_task]]
+                ) if info.levels else jnp.zeros(k_task, dtype)
+        return (d_next, cstate, acc), rec
+
+    (d_end, _, acc), rec = jax.lax.scan(body, (d0, state0, acc0), jnp.arange(steps))
+    s_err, m_err, n_sat, m_prim, n_ns, n_nf, bad = acc
+    bad = bad | ~(jnp.all(jnp.isfinite(d_end.qpos)) & jnp.all(jnp.isfinite(d_end.qvel)))
+    metrics = Metrics(
+        rms_err=1e3 * jnp.sqrt(s_err / steps),
+        max_err=1e3 * m_err,
+        sat_frac=n_sat.astype(dtype) / (steps * nv),
+        max_prim_res=m_prim,
+        n_not_solved=n_ns,
+        n_nonfinite_input=n_nf,
+        nonfinite=bad,
+    )
+    return Rollout(traces=rec, metrics=metrics, qpos=d_end.qpos, qvel=d_end.qvel)
+
+
+def tracking_params_fn(
+    ctrl: Controller, ref: scenarios.Tracking, base: Params
+) -> Callable[[jax.Array], Params]:
+    """``t -> Params``: ``base`` with the level-1 frame targets from the reference at ``t``."""
+    return lambda t: scenarios.tracking_params(ctrl, ref, t, base)
+
+
+def env_rollout(
+    ctrl: Controller,
+    mx: mjx.Model,
+    inputs: EnvInputs,
+    steps: int,
+    traces: tuple[str, ...] = (),
+    ref: scenarios.Tracking | None = None,
+) -> Rollout:
+    """One env from its :class:`EnvInputs`: gains, reference and masses traced (vmap me).
+
+    The base params are ``ctrl.default_params`` at the initial state (the robot's limits, the
+    frames holding their initial pose, joint damping with ``kpj = 0``), then the gains of
+    ``inputs`` and, if a reference is given (``inputs.ref`` first, else ``ref``), the frame
+    targets of the paper's tracking task at ``t = k · dt``.
+    """
+    if inputs.body_mass is not None:
+        mx = mx.replace(body_mass=jnp.asarray(inputs.body_mass, mx.body_mass.dtype))
+    d0 = mjx.make_data(mx)
+    dtype = d0.qpos.dtype
+    qpos0 = jnp.asarray(inputs.qpos0, dtype)
+    qvel0 = jnp.asarray(inputs.qvel0, dtype)
+    terms0 = terms_from_mjx_data(ctrl.robot, mx, smooth(mx, d0.replace(qpos=qpos0, qvel=qvel0)))
+    base = ctrl.default_params(terms0)
+    base = with_gains(ctrl, base, *(jnp.asarray(g, dtype) for g in (inputs.kp, inputs.kv,
+                                                                    inputs.kvj)))
+    base = jax.tree.map(lambda x: jnp.asarray(x, dtype), base)
+    reference = inputs.ref if inputs.ref is not None else ref
+    params = base if reference is None else tracking_params_fn(ctrl, reference, base)
+    return rollout(ctrl, mx, qpos0, qvel0, params, steps, traces=traces, d0=d0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Batches: chunks and devices
+
+
+def _is_cpu(devices) -> bool:
+    return all(dv.platform == "cpu" for dv in devices)
+
+
+def default_chunk(batch: int, devices=None) -> int:
+    """Envs per chunk: 64 on CPU (DESIGN §5: larger MJX batches hang XLA:CPU), else the whole
+    per-device batch."""
+    devices = jax.devices() if devices is None else devices
+    per_dev = -(-batch // len(devices))
+    return min(64, per_dev) if _is_cpu(devices) else per_dev
+
+
+def map_chunks(fn, chunk: int):
+    """``run(mx, inputs, *shared)``: ``fn`` (already vmapped over a leading axis) applied to a
+    batch in ``lax.map`` chunks of ``chunk`` envs. The batch is padded with copies of its last
+    env to a multiple of ``chunk`` and reshaped by hand (``lax.map(batch_size=)`` trips on
+    MJX's zero-size fields); the padding is dropped from the result."""
+
+    def run(mx, inputs, *shared):
+        b = jax.tree.leaves(inputs)[0].shape[0]
+        n = -(-b // chunk)
+        pad = n * chunk - b
+
+        def prep(x):
+            if pad:
+                x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)])
+            return x.reshape((n, chunk) + x.shape[1:])
+
+        xs = jax.tree.map(prep, inputs)
+        if n == 1:
+            out = jax.tree.map(lambda y: y[None], fn(mx, jax.tree.map(lambda y: y[0], xs), *shared))
+        else:
+            out = jax.lax.map(lambda c: fn(mx, c, *shared), xs)
+        return jax.tree.map(lambda y: y.reshape((n * chunk,) + y.shape[2:])[:b], out)
+
+    return run
+
+
+def _mesh(devices: tuple) -> Mesh:
+    return Mesh(np.asarray(devices), ("batch",))
+
+
+def batch_fn(env_fn, chunk: int | None, devices: tuple):
+    """Jitted ``(mx, inputs, *shared) -> outputs`` running ``env_fn(mx, one_env, *shared)``
+    over the leading axis of ``inputs``: ``vmap``, in ``lax.map`` chunks of ``chunk`` envs per
+    device (``None``: no chunking), sharded over ``devices`` with ``shard_map`` on the batch
+    axis when there are several (the batch must then divide evenly by ``len(devices)``; the
+    model and ``shared`` are replicated — place the arguments with :func:`shard_args`).
+    Every env is computed exactly as on one device, so results are identical."""
+
+    def vfn(mx, inputs, *shared):
+        return jax.vmap(lambda e: env_fn(mx, e, *shared))(inputs)
+
+    local = vfn if chunk is None else map_chunks(vfn, chunk)
+    devices = tuple(devices)
+    if len(devices) == 1:
+        return jax.jit(local)
+    mesh = _mesh(devices)
+    spec = PartitionSpec("batch")
+
+    def sharded(mx, inputs, *shared):
+        # The model goes in as a replicated argument (its numpy fields are static metadata).
+        f = jax.shard_map(
+            local,
+            mesh=mesh,
+            in_specs=(PartitionSpec(), spec) + (PartitionSpec(),) * len(shared),
+            out_specs=spec,
+            check_vma=False,
+        )
+        return f(mx, inputs, *shared)
+
+    return jax.jit(sharded, out_shardings=NamedSharding(mesh, spec))
+
+
+def shard_args(devices: tuple, mx, inputs, *shared):
+    """Place ``(mx, inputs, *shared)`` for :func:`batch_fn` over ``devices``: the model and
+    ``shared`` replicated, ``inputs`` split along its leading (batch) axis. One device: the
+    arguments unchanged."""
+    devices = tuple(devices)
+    if len(devices) == 1:
+        return (mx, inputs, *shared)
+    mesh = _mesh(devices)
+    rep = NamedSharding(mesh, PartitionSpec())
+    bat = NamedSharding(mesh, PartitionSpec("batch"))
+    return (
+        jax.device_put(mx, rep),
+        jax.device_put(inputs, bat),
+        *(jax.device_put(x, rep) for x in shared),
+    )
+
+
+@functools.lru_cache(maxsize=64)
+def rollout_fn(ctrl: Controller, steps: int, traces: tuple = (), chunk: int | None = None,
+               devices: tuple | None = None):
+    """The jitted batched :func:`env_rollout`: ``f(mx, inputs, ref) -> Rollout`` (cached per
+    static configuration; ``ctrl`` hashes by identity). ``inputs``' batch must divide evenly by
+    ``len(devices)`` (place the arguments with :func:`shard_args`); use
+    ``f.lower(mx, inputs, ref).compile()`` to compile ahead of time."""
+    devices = tuple(jax.devices()) if devices is None else tuple(devices)
+    return batch_fn(lambda mx, e, ref: env_rollout(ctrl, mx, e, steps, traces, ref), chunk,
+                    devices)
+
+
+def batched_rollout(
+    ctrl: Controller,
+    mx: mjx.Model,
+    inputs: EnvInputs,
+    steps: int,
+    traces: tuple[str, ...] = (),
+    ref: scenarios.Tracking | None = None,
+    chunk: int | None = None,
+    mode: str = "map",
+    devices: tuple | None = None,
+) -> Rollout:
+    """Roll out a batch of envs (every :class:`EnvInputs` leaf has a leading axis B).
+
+    Args:
+        ctrl, mx, steps, traces, ref: as in :func:`env_rollout` (``ref`` shared by all envs).
+        chunk: envs per chunk (default :func:`default_chunk`: 64 on CPU, the per-device batch
+            elsewhere).
+        mode: ``"map"`` — one compiled function, chunks run by ``lax.map`` on the device
+            (results stay on device); ``"loop"`` — one compiled function of ``chunk`` envs
+            called per chunk from Python, results gathered to host numpy as they finish (for
+            batches whose traces do not fit device memory).
+        devices: devices to shard the batch over (default all visible ``jax.devices()``); the
+            batch is split evenly (padded with copies of the last env to a multiple of
+            ``len(devices) · chunk``) with ``shard_map`` and each device chunks its part.
+
+    Returns:
+        :class:`Rollout` with a leading axis B on every leaf. Every env's result is
+        independent of the others (bit-identical whatever its batch mates; tested).
+    """
+    if mode not in ("map", "loop"):
+        raise ValueError(f"mode must be 'map' or 'loop', got {mode!r}")
+    devices = tuple(jax.devices()) if devices is None else tuple(devices)
+    traces = tuple(traces)
+    b = int(jax.tree.leaves(inputs)[0].shape[0])
+    chunk = default_chunk(b, devices) if chunk is None else int(chunk)
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    nd = len(devices)
+    if mode == "loop":
+        per_call = chunk * nd
+        fn = rollout_fn(ctrl, int(steps), traces, None, devices)
+        outs = []
+        for s in range(0, b, per_call):
+            part = jax.tree.map(lambda x, s=s: _pad(x[s : s + per_call], per_call), inputs)
+            res = fn(*shard_args(devices, mx, part, ref))
+            n_real = min(per_call, b - s)
+            outs.append(jax.tree.map(lambda y, n=n_real: np.asarray(y)[:n], res))
+        return jax.tree.map(lambda *ys: np.concatenate(ys), *outs)
+    per_dev = -(-b // nd)
+    per_dev = -(-per_dev // chunk) * chunk if per_dev > chunk else per_dev
+    # One chunk per device needs no lax.map (and shares the compiled function of mode="loop").
+    fn = rollout_fn(ctrl, int(steps), traces, chunk if chunk < per_dev else None, devices)
+    padded = jax.tree.map(lambda x: _pad(x, per_dev * nd), inputs)
+    res = fn(*shard_args(devices, mx, padded, ref))
+    return jax.tree.map(lambda y: y[:b], res) if per_dev * nd != b else res
+
+
+def _pad(x, n: int):
+    """``x`` padded along axis 0 to length ``n`` with copies of its last row."""
+    x = jnp.asarray(x)
+    if x.shape[0] == n:
+        return x
+    return jnp.concatenate([x, jnp.repeat(x[-1:], n - x.shape[0], axis=0)])
+
+
+# ---------------------------------------------------------------------------------------------
+# Inputs and outputs
+
+
+def random_inputs(
+    robot,
+    n: int,
+    seed: int = 0,
+    qpos_noise: float = 0.02,
+    kp=100.0,
+    kv=5.0,
+    kvj=10.0,
+    dtype=None,
+) -> EnvInputs:
+    """``n`` envs starting at home + uniform noise of ±``qpos_noise`` [rad | m] (seeded numpy),
+    at rest, with the given gains (scalars or (n,) arrays). Deterministic in ``seed``."""
+    rng = np.random.default_rng(seed)
+    home = np.asarray(robot.home, dtype=float)
+    qpos = home + rng.uniform(-qpos_noise, qpos_noise, size=(n, robot.nq))
+    lo = robot.model.jnt_range[robot.model.dof_jntid, 0]
+    hi = robot.model.jnt_range[robot.model.dof_jntid, 1]
+    limited = robot.model.jnt_limited[robot.model.dof_jntid].astype(bool)
+    qpos = np.where(limited, np.clip(qpos, lo, hi), qpos)
+    dtype = jnp.zeros(()).dtype if dtype is None else dtype
+
+    def arr(v):
+        return jnp.asarray(np.broadcast_to(np.asarray(v, dtype=float), (n,)), dtype)
+
+    return EnvInputs(
+        qpos0=jnp.asarray(qpos, dtype),
+        qvel0=jnp.zeros((n, robot.nv), dtype),
+        kp=arr(kp),
+        kv=arr(kv),
+        kvj=arr(kvj),
+    )
+
+
+def home_tracking(
+    ctrl: Controller, mx: mjx.Model, qpos: np.ndarray | None = None, **kw
+) -> scenarios.Tracking:
+    """The paper's tracking reference (``scenarios.tracking``, keyword args ``kw``) starting at
+    the frames' poses at ``qpos`` (default the robot's home pose). Jitted (eager MJX is slow)."""
+
+    def build(mx, q):
+        d = mjx.make_data(mx)
+        terms = terms_from_mjx_data(ctrl.robot, mx, smooth(mx, d.replace(qpos=q)))
+        return scenarios.tracking(terms.pos, terms.rot, **kw)
+
+    dtype = jnp.zeros(()).dtype
+    q = np.asarray(ctrl.robot.home if qpos is None else qpos)
+    return jax.jit(build)(mx, jnp.asarray(q, dtype))
+
+
+def to_trace(ctrl: Controller, out: Rollout, env: int | None = None) -> Trace:
+    """A :class:`hqp_jax.trace.Trace` of one env (``env`` index into a batched result, or
+    ``None`` for an unbatched one). Needs traces t, qpos, qvel, tau, ee_pos, ee_rot, ee_pos_des,
+    ee_rot_des, slack_norm, prim_res, status."""
+    tr = out.traces
+    need = ("t", "qpos", "qvel", "tau", "ee_pos", "ee_rot", "ee_pos_des", "ee_rot_des",
+            "slack_norm", "prim_res", "status")
+    missing = [n for n in need if n not in tr]
+    if missing:
+        raise ValueError(f"to_trace needs traces {missing}")
+    pick = (lambda x: np.asarray(x)) if env is None else (lambda x: np.asarray(x)[env])
+    robot = ctrl.robot
+    return Trace(
+        **{n: pick(tr[n]) for n in need},
+        tau_min=np.asarray(robot.tau_min),
+        tau_max=np.asarray(robot.tau_max),
+        frame_names=robot.frame_names,
+        dof_names=robot.dof_names,
+    )

@@ -1,0 +1,194 @@
+#!/usr/bin/env python
+"""Throughput of batched controlled rollouts vs. physics-only MJX, on the GPU (or CPU --quick).
+
+For every batch size (``--batches``, default 1024 … 262144, stopping at the first that does not
+fit: the largest that fits is reported), in the same process and on the same device(s):
+
+* **controlled**: ``sim.rollout_fn`` — per step the smooth stages, ``Terms``, the strict-priority
+  cascade (``--formulation``, default rhqp) on the paper's tracking task, and the rest of the MJX
+  step; ``vmap`` over the batch, ``scan`` over ``--steps``, sharded over all visible devices.
+* **physics**: the same model under ``mjx.step`` in ``scan`` + ``vmap`` with gravity
+  compensation ``ctrl = qfrc_bias`` of the previous step (no controller) — the baseline.
+
+Reported per batch: compile time (``.lower().compile()``, timed separately — runs never include
+compilation), best-of-``--repeats`` wall time of a run after a warm-up run, env-steps/s
+(batch · steps / run time), controlled/physics slowdown, the compiled program's memory analysis
+and the device memory stats (``peak_bytes_in_use`` where the backend reports it). float32 unless
+``--x64``. ``--json PATH`` writes everything.
+
+    python scripts/bench_gpu.py --json out/bench_gpu.json                 # H100 / H200
+    python scripts/bench_gpu.py --quick                                   # CPU smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+
+import numpy as np
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--batches", default=None,
+                   help="comma-separated batch sizes (default 1024,4096,16384,65536,131072,262144;"
+                        " --quick: 2,4)")
+    p.add_argument("--steps", type=int, default=None, help="steps per run (default 200; quick 5)")
+    p.add_argument("--formulation", default="rhqp", choices=("rhqp", "hqp", "osf"))
+    p.add_argument("--repeats", type=int, default=3, help="timed runs per measurement (best)")
+    p.add_argument("--chunk", type=int, default=None,
+                   help="envs per lax.map chunk per device (default: whole batch on GPU, 64 CPU)")
+    p.add_argument("--x64", action="store_true", help="float64 (default float32)")
+    p.add_argument("--skip-physics", action="store_true", help="no physics-only baseline")
+    p.add_argument("--quick", action="store_true", help="tiny sizes (CPU smoke test)")
+    p.add_argument("--json", help="write the results here")
+    a = p.parse_args(argv)
+    if a.batches is None:
+        a.batches = "2,4" if a.quick else "1024,4096,16384,65536,131072,262144"
+    a.batches = [int(b) for b in str(a.batches).split(",") if b.strip()]
+    if a.steps is None:
+        a.steps = 5 if a.quick else 200
+    return a
+
+
+def is_oom(e: BaseException) -> bool:
+    msg = str(e)
+    return any(s in msg for s in ("RESOURCE_EXHAUSTED", "Out of memory", "out of memory",
+                                  "OOM", "Failed to allocate"))
+
+
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    import jax
+
+    if a.x64:
+        jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    from mujoco import mjx
+
+    from hqp_jax import controller, dynamics, sim
+    from hqp_jax import robot as robot_mod
+
+    devices = tuple(jax.devices())
+    nd = len(devices)
+    robot = robot_mod.load()
+    mx = dynamics.put_model(robot)
+    ctrl = controller.paper_controller(robot, a.formulation)
+    ref = sim.home_tracking(ctrl, mx)
+    act = np.asarray(robot.act_dof)
+    gear = np.asarray(robot.gear)
+    steps = a.steps
+
+    def physics_env(mx, e):
+        # Gravity compensation with the previous step's bias forces (computed by mjx.forward
+        # inside mjx.step anyway), so the arms do not fall; no controller.
+        d0 = mjx.make_data(mx).replace(qpos=e.qpos0, qvel=e.qvel0)
+
+        def body(d, _):
+            d = mjx.step(mx, d.replace(ctrl=d.qfrc_bias[act] / jnp.asarray(gear, d.qpos.dtype)))
+            return d, None
+
+        d, _ = jax.lax.scan(body, d0, None, length=steps)
+        return d.qpos, d.qvel
+
+    info = dict(
+        device=str(devices[0].device_kind), platform=devices[0].platform, n_devices=nd,
+        jax=jax.__version__, host=platform.node(), formulation=a.formulation, steps=steps,
+        dtype="float64" if a.x64 else "float32", repeats=a.repeats, results=[],
+    )
+    print(f"[bench_gpu] {nd} x {info['device']} ({info['platform']}), jax {jax.__version__}, "
+          f"{info['dtype']}, {a.formulation}, {steps} steps/run", file=sys.stderr)
+
+    def measure(fn, args, batch):
+        t0 = time.perf_counter()
+        compiled = fn.lower(*args).compile()
+        t_compile = time.perf_counter() - t0
+        mem = None
+        try:
+            ma = compiled.memory_analysis()
+            if ma is not None:
+                mem = {k: int(getattr(ma, k)) for k in (
+                    "argument_size_in_bytes", "output_size_in_bytes", "temp_size_in_bytes",
+                    "generated_code_size_in_bytes") if hasattr(ma, k)}
+        except Exception:  # noqa: BLE001 - not every backend implements it
+            mem = None
+        jax.block_until_ready(compiled(*args))  # warm-up (allocations, autotuning)
+        best = np.inf
+        for _ in range(a.repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled(*args))
+            best = min(best, time.perf_counter() - t0)
+        return dict(compile_s=t_compile, run_s=best, env_steps_per_s=batch * steps / best,
+                    memory_analysis=mem)
+
+    largest = None
+    for batch in a.batches:
+        if batch % nd:
+            print(f"[bench_gpu] skip batch {batch}: not divisible by {nd} devices", file=sys.stderr)
+            continue
+        per_dev = batch // nd
+        chunk = a.chunk if a.chunk else sim.default_chunk(batch, devices)
+        chunk = min(chunk, per_dev)
+        if per_dev % chunk:
+            print(f"[bench_gpu] skip batch {batch}: {per_dev} envs/device not a multiple of "
+                  f"chunk {chunk}", file=sys.stderr)
+            continue
+        row = dict(batch=batch, chunk=chunk)
+        try:
+            inputs = sim.random_inputs(robot, batch, seed=0)
+            fn = sim.rollout_fn(ctrl, steps, (), chunk if chunk < per_dev else None, devices)
+            row["controlled"] = measure(fn, sim.shard_args(devices, mx, inputs, ref), batch)
+            if not a.skip_physics:
+                pfn = sim.batch_fn(physics_env, chunk if chunk < per_dev else None, devices)
+                row["physics"] = measure(pfn, sim.shard_args(devices, mx, inputs), batch)
+            try:
+                stats = devices[0].memory_stats()
+            except Exception:  # noqa: BLE001 - CPU has none
+                stats = None
+            if stats:
+                row["memory_stats"] = {k: int(v) for k, v in stats.items()
+                                       if k in ("peak_bytes_in_use", "bytes_in_use",
+                                                "bytes_limit", "largest_alloc_size")}
+        except Exception as e:  # noqa: BLE001
+            if is_oom(e):
+                row["oom"] = str(e).splitlines()[0][:300]
+                info["results"].append(row)
+                print(f"[bench_gpu] batch {batch}: out of memory, stopping", file=sys.stderr)
+                break
+            raise
+        info["results"].append(row)
+        largest = batch
+        c = row["controlled"]
+        msg = f"[bench_gpu] batch {batch}: controlled {c['env_steps_per_s']:.3g} env-steps/s"
+        if "physics" in row:
+            msg += f", physics {row['physics']['env_steps_per_s']:.3g}"
+        print(msg, file=sys.stderr)
+    info["largest_batch_that_fit"] = largest
+
+    hdr = (f"{'batch':>8} {'ctrl compile s':>14} {'ctrl steps/s':>13} {'phys compile s':>14} "
+           f"{'phys steps/s':>13} {'slowdown':>9} {'peak MiB':>9}")
+    print(hdr)
+    print("-" * len(hdr))
+    for r in info["results"]:
+        if "oom" in r:
+            print(f"{r['batch']:>8}  out of memory")
+            continue
+        c, p = r["controlled"], r.get("physics")
+        peak = r.get("memory_stats", {}).get("peak_bytes_in_use")
+        print(f"{r['batch']:>8} {c['compile_s']:>14.1f} {c['env_steps_per_s']:>13.4g} "
+              f"{(p['compile_s'] if p else float('nan')):>14.1f} "
+              f"{(p['env_steps_per_s'] if p else float('nan')):>13.4g} "
+              f"{(p['env_steps_per_s'] / c['env_steps_per_s'] if p else float('nan')):>9.1f} "
+              f"{(peak / 2**20 if peak else float('nan')):>9.0f}")
+    print(f"largest batch that fit: {largest}")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(info, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
