@@ -48,6 +48,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from hqp_jax import ipm
 from hqp_jax import qp as qpsolve
 from hqp_jax.dynamics import Terms
 from hqp_jax.tasks import TaskRows
@@ -69,14 +70,24 @@ class CascadeConfig:
 
     Attributes:
         formulation: ``"rhqp"`` | ``"hqp"`` | ``"osf"``.
+        rhqp_coordinates: how rhqp parametrizes its decision τ* = T x — ``"torque"``
+            (T = I, the paper's variable as is), ``"cholesky"`` (T = L with M = L Lᵀ, the
+            default: balanced conditioning) or ``"accel"`` (T = M). Same QP, same size n; only
+            the numerics differ.
         accel_bounds: include the joint-acceleration rows ``q̲̈ ≤ q̈ ≤ q̈̄``.
         slack_bounds: per level (or one bool for all): include rows ``w̲_k ≤ w_k ≤ w̄_k``.
         regularization: final objective; ``"torque"`` = ``½ Σ W_i τ_i²`` of the applied torque
             (eq. 9 / 18 made consistent: ``‖τ* + h‖²`` in rhqp); ``"accel"`` = acceleration
             energy ``½ q̈ᵀ M q̈ = ½ τ*ᵀ M⁻¹ τ*`` weighted by the scalar ``reg_weight[0]``
             (OSF's metric: with it, rhqp equals osf when no inequality is active).
-        qp: ADMM settings of the task levels.
-        reg_qp: ADMM settings of the regularization QP (default: ``qp``).
+        qp: solver of the task levels: ``ipm.IPMSettings`` (default; fixed-iteration
+            interior point, ~1e-10 in 25 Newton steps whatever the conditioning) or
+            ``qp.ADMMSettings`` (fixed-iteration ADMM + polish; cheaper iterations, accurate
+            when warm-started close to the solution, e.g. in a 1 kHz loop).
+        reg_qp: settings of the regularization QP (default: ``qp``).
+        warm_active_set: try the previous step's active set first (exact KKT solve +
+            certificate), falling back to the full solver (``lax.cond``) — the real-time
+            fast path; results are the same either way (to the certificate's 1e-9).
         rank_tol: eigenvalue threshold (relative to the largest) of the row-normalized Gram
             matrix below which a direction counts as free (null space).
         freeze_tol: a bound row is frozen for lower levels when its multiplier exceeds
@@ -87,11 +98,13 @@ class CascadeConfig:
     """
 
     formulation: str = "rhqp"
+    rhqp_coordinates: str = "cholesky"
     accel_bounds: bool = True
     slack_bounds: bool | tuple[bool, ...] = False
     regularization: str = "torque"
-    qp: qpsolve.ADMMSettings = qpsolve.ADMMSettings()
-    reg_qp: qpsolve.ADMMSettings | None = None
+    qp: ipm.IPMSettings | qpsolve.ADMMSettings = ipm.IPMSettings()
+    reg_qp: ipm.IPMSettings | qpsolve.ADMMSettings | None = None
+    warm_active_set: bool = True
     rank_tol: float = 1e-11
     freeze_tol: float = 1e-7
     active_tol: float = 1e-6
@@ -101,10 +114,19 @@ class CascadeConfig:
     def __post_init__(self):
         if self.formulation not in FORMULATIONS:
             raise ValueError(f"formulation must be one of {FORMULATIONS}, got {self.formulation!r}")
+        if self.rhqp_coordinates not in ("torque", "cholesky", "accel"):
+            raise ValueError(
+                "rhqp_coordinates must be 'torque', 'cholesky' or 'accel', got "
+                f"{self.rhqp_coordinates!r}")
         if self.regularization not in REGULARIZATIONS:
             raise ValueError(
                 f"regularization must be one of {REGULARIZATIONS}, got {self.regularization!r}"
             )
+        for name in ("qp", "reg_qp"):
+            v = getattr(self, name)
+            if not (isinstance(v, ipm.IPMSettings | qpsolve.ADMMSettings) or
+                    (v is None and name == "reg_qp")):
+                raise TypeError(f"{name} must be IPMSettings or ADMMSettings, got {v!r}")
         for name in ("rank_tol", "freeze_tol", "active_tol", "clip_tol", "fallback_damping"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -190,29 +212,41 @@ def _layout(config: CascadeConfig, terms: Terms, bounds: Bounds, Minv: jax.Array
     if config.regularization == "torque":
         W = jnp.diag(bounds.reg_weight)
     if config.formulation == "rhqp":
-        # x = τ*; q̈ = M⁻¹ τ*; τ = τ* + h (eqs. 13, 20)
-        C = [eye]
+        # Decision: the h-free torque τ* = T x (eqs. 13, 20), q̈ = M⁻¹ τ*, τ = τ* + h. T is a
+        # fixed change of coordinates (same QP, same size n): T = I is τ* itself; T = L
+        # (M = L Lᵀ) balances the task rows G = A M⁻¹ T = A L⁻ᵀ, whose Gram matrix otherwise
+        # carries cond(M)² (the lift's 55 kg next to the wrists' 0.05 kg m²); T = M gives
+        # acceleration coordinates.
+        if config.rhqp_coordinates == "torque":
+            T, MinvT = eye, Minv
+        elif config.rhqp_coordinates == "cholesky":
+            L = jnp.linalg.cholesky(M)
+            T = L
+            MinvT = jax.scipy.linalg.solve_triangular(L.T, eye, lower=False)
+        else:
+            T, MinvT = M, eye
+        C = [T]
         lo = [bounds.tau_min - h]
         hi = [bounds.tau_max - h]
         if config.accel_bounds:
-            C.append(Minv)
+            C.append(MinvT)
             lo.append(bounds.qdd_min)
             hi.append(bounds.qdd_max)
         if config.regularization == "torque":
-            reg_P, reg_q = W, W @ h  # ½(τ*+h)ᵀW(τ*+h)
+            reg_P, reg_q = T.T @ W @ T, T.T @ (W @ h)  # ½(Tx + h)ᵀW(Tx + h)
         else:
-            reg_P, reg_q = bounds.reg_weight[0] * Minv, jnp.zeros(n, M.dtype)
+            reg_P, reg_q = bounds.reg_weight[0] * (T.T @ MinvT), jnp.zeros(n, M.dtype)
         return _Layout(
             n_x=n,
-            task=lambda r: (r.A @ Minv, r.b),
+            task=lambda r: (r.A @ MinvT, r.b),
             rows_C=jnp.concatenate(C),
             rows_lo=jnp.concatenate(lo),
             rows_hi=jnp.concatenate(hi),
             rows_eq=(False,) * (n * len(C)),
-            reg_P=reg_P,
+            reg_P=0.5 * (reg_P + reg_P.T),
             reg_q=reg_q,
-            tau=lambda x: x + h,
-            qdd=lambda x: Minv @ x,
+            tau=lambda x: T @ x + h,
+            qdd=lambda x: MinvT @ x,
         )
     # hqp: x = (q̈, τ); dynamics M q̈ − τ = −h as equality rows (eq. 4)
     zero = jnp.zeros((n, n), M.dtype)
@@ -260,17 +294,47 @@ def _null_basis(R: jax.Array, n_x: int, rank_tol: float) -> tuple[jax.Array, jax
     return V * free[None, :].astype(R.dtype), jnp.sum(free).astype(jnp.int32)
 
 
-def _reduced_solve(P, q, C, lo, hi, x0, Z, warm_x, warm_y, settings):
-    """Solve min ½xᵀPx + qᵀx s.t. lo ≤ C x ≤ hi over x = x0 + Z z; returns (x, sol)."""
+def _reduced_solve(P, q, C, lo, hi, x0, Z, warm_x, warm_y, settings, eq_rows=(), fast=False):
+    """Solve min ½xᵀPx + qᵀx s.t. lo ≤ C x ≤ hi over x = x0 + Z z; returns (x, sol).
+
+    ``eq_rows`` (static) are the equality rows (the dynamics rows of hqp)."""
     Pz = Z.T @ P @ Z
     Pz = 0.5 * (Pz + Pz.T)
     qz = Z.T @ (P @ x0 + q)
     Cx0 = C @ x0
     Az = C @ Z
     lz, uz = lo - Cx0, hi - Cx0
-    zw = Z.T @ (warm_x - x0)
-    warm = qpsolve.QPState(x=zw, z=jnp.clip(Az @ zw, lz, uz), y=warm_y)
-    sol = qpsolve.solve(qpsolve.QP(P=Pz, q=qz, A=Az, l=lz, u=uz), settings, warm)
+    problem = qpsolve.QP(P=Pz, q=qz, A=Az, l=lz, u=uz)
+    if isinstance(settings, ipm.IPMSettings):
+        # Start at the higher level's solution (z = 0), which is feasible for this level.
+        zw = jnp.zeros_like(qz)
+        warm = qpsolve.QPState(x=zw, z=jnp.clip(Az @ zw, lz, uz), y=jnp.zeros_like(lz))
+
+        def full():
+            return ipm.solve(problem, settings, warm, eq_rows=eq_rows)
+
+        if not fast:
+            sol = full()
+        else:
+            # Fast path: the previous control step's active set (rows with a clearly non-zero
+            # multiplier), solved exactly and certified by the KKT conditions; the interior
+            # point runs only when the certificate fails (lax.cond: on a single instance only
+            # the taken branch runs; under vmap both do and the result is selected).
+            thr = 1e-9 * (1.0 + jnp.max(jnp.abs(warm_y)))
+            zc, yc, ok = qpsolve.active_set_solve(problem, warm_y < -thr, warm_y > thr)
+
+            def fast_sol():
+                zcl = jnp.clip(Az @ zc, lz, uz)
+                prim, dual, _, _ = qpsolve._residuals(problem, zc, zcl, yc)
+                return qpsolve.QPSolution(zc, zcl, yc, prim, dual,
+                                          jnp.asarray(qpsolve.SOLVED, jnp.int32),
+                                          jnp.asarray(True))
+
+            sol = jax.lax.cond(ok, fast_sol, full)
+    else:
+        zw = Z.T @ (warm_x - x0)
+        warm = qpsolve.QPState(x=zw, z=jnp.clip(Az @ zw, lz, uz), y=warm_y)
+        sol = qpsolve.solve(problem, settings, warm)
     return x0 + Z @ sol.x, sol
 
 
@@ -382,6 +446,7 @@ def _hierarchy(config, terms, levels, bounds, state):
     pins = []  # rows kept by lower levels (normalized later)
     infos, xs, ys = [], [], []
     eq_mask = jnp.asarray(lay.rows_eq)
+    eq_rows = tuple(i for i, e in enumerate(lay.rows_eq) if e)
     for k, rows in enumerate(levels):
         G, c = lay.task(rows)
         C, lo, hi = lay.rows_C, lay.rows_lo, lay.rows_hi
@@ -395,8 +460,8 @@ def _hierarchy(config, terms, levels, bounds, state):
         R = jnp.concatenate(pins) if pins else jnp.zeros((0, lay.n_x), x.dtype)
         Z, n_free = _null_basis(R, lay.n_x, config.rank_tol)
         x, sol = _reduced_solve(
-            G.T @ G, -G.T @ c, C, lo, hi, x, Z, state.x[k], state.y[k], config.qp
-        )
+            G.T @ G, -G.T @ c, C, lo, hi, x, Z, state.x[k], state.y[k], config.qp, eq_rows,
+            config.warm_active_set)
         frozen = _frozen(config, sol.y, C @ x, lo, hi, eqk)
         pins += [G, C * frozen[:, None]]
         infos.append(_info(sol, frozen, n_free))
@@ -407,7 +472,7 @@ def _hierarchy(config, terms, levels, bounds, state):
     C, lo, hi = lay.rows_C, lay.rows_lo, lay.rows_hi
     reg_settings = config.reg_qp or config.qp
     x, sol = _reduced_solve(lay.reg_P, lay.reg_q, C, lo, hi, x, Z, state.x[-1], state.y[-1],
-                            reg_settings)
+                            reg_settings, eq_rows, config.warm_active_set)
     frozen = _frozen(config, sol.y, C @ x, lo, hi, eq_mask)
     infos.append(_info(sol, frozen, n_free))
     xs.append(x)
@@ -417,7 +482,9 @@ def _hierarchy(config, terms, levels, bounds, state):
 
 def _frozen(config, y, Cx, lo, hi, eq):
     """Bound rows whose multiplier is clearly non-zero and that are active: kept below."""
-    thr = config.freeze_tol * (1.0 + jnp.max(jnp.abs(y)))
+    # Equality rows (hqp's dynamics) are excluded from the scale so that both formulations,
+    # whose bound-row multipliers are the same numbers, make the same decisions.
+    thr = config.freeze_tol * (1.0 + jnp.max(jnp.where(eq, 0.0, jnp.abs(y))))
     tol_lo = config.active_tol * (1.0 + jnp.abs(jnp.where(jnp.isfinite(lo), lo, 0.0)))
     tol_hi = config.active_tol * (1.0 + jnp.abs(jnp.where(jnp.isfinite(hi), hi, 0.0)))
     at_lo = (y < -thr) & (Cx - lo <= tol_lo)

@@ -605,3 +605,66 @@ def solve(
 def warm_state(sol: QPSolution) -> QPState:
     """Warm start for the next :func:`solve` from a previous solution."""
     return QPState(sol.x, sol.z, sol.y)
+
+
+# --------------------------------------------------------------------------------------------
+# warm active-set step (used by the cascade's real-time fast path)
+
+
+def active_set_solve(
+    qp: QP, lower: Array, upper: Array, iters: int = 8, rho: float = 1e8, delta: float = 1e-10
+) -> tuple[Array, Array, Array]:
+    """Solve the QP on a *guessed* active set and certify the result.
+
+    The rows in ``lower`` / ``upper`` (and every equality row) are held at their bounds; the
+    equality-constrained QP is solved by the proximal method of multipliers with penalty
+    ``rho`` (relative to ‖P‖) and one explicit (n, n) inverse, ``iters`` refinement steps
+    (static). The candidate is certified optimal for the full QP when it satisfies all rows,
+    the dual residual is small and the multipliers have the right signs (the KKT conditions,
+    at ``1e-9`` relative in float64 / ``1e-4`` in float32).
+
+    Args:
+        qp: the problem.
+        lower, upper: (m,) bool guesses of the rows at their lower / upper bound.
+        iters, rho, delta: static refinement parameters.
+
+    Returns:
+        (x, y, certified): the candidate, its multipliers (OSQP sign convention) and whether
+        it is a KKT point of the full problem.
+    """
+    P, q, A, l, u = _cast(qp)
+    n, m = q.shape[0], l.shape[0]
+    dtype = q.dtype
+    f64 = jnp.finfo(dtype).bits >= 64
+    tol = 1e-9 if f64 else 1e-4
+    l_fin, u_fin = l > -INF_BOUND, u < INF_BOUND
+    eq = (l == u) & l_fin & u_fin
+    lower = (lower | eq) & l_fin
+    upper = upper & u_fin & ~lower
+    act = (lower | upper).astype(dtype)
+    b = jnp.where(lower, jnp.where(l_fin, l, 0.0), jnp.where(upper, jnp.where(u_fin, u, 0.0), 0.0))
+    scale = jnp.maximum(1.0, jnp.maximum(_inf_norm(P), _inf_norm(A) ** 2))
+    r, d = rho * scale, delta * scale
+    Aw = act[:, None] * A
+    K = P + d * jnp.eye(n, dtype=dtype) + r * (Aw.T @ Aw)
+    Kinv = cho_solve(cho_factor(0.5 * (K + K.T), lower=True), jnp.eye(n, dtype=dtype))
+
+    def body(_, xy):
+        x, y = xy
+        x = Kinv @ (d * x + r * (Aw.T @ b) - q - Aw.T @ y)
+        y = act * (y + r * (A @ x - b))
+        return x, y
+
+    x, y = lax.fori_loop(0, iters, body, (jnp.zeros(n, dtype), jnp.zeros(m, dtype)))
+    Ax = A @ x
+    rs = 1.0 + jnp.maximum(_inf_norm(jnp.where(l_fin, l, 0.0)), _inf_norm(jnp.where(u_fin, u, 0.0)))
+    feas = jnp.all((Ax >= jnp.where(l_fin, l, -jnp.inf) - tol * rs)
+                   & (Ax <= jnp.where(u_fin, u, jnp.inf) + tol * rs))
+    grad = P @ x + q
+    dual = _inf_norm(grad + A.T @ y)
+    dscale = 1.0 + jnp.maximum(_inf_norm(grad), _inf_norm(q))
+    signs = jnp.all(jnp.where(lower & ~eq, y <= tol * dscale, True)) & jnp.all(
+        jnp.where(upper & ~eq, y >= -tol * dscale, True))
+    finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
+    ok = finite & feas & signs & (dual <= tol * dscale)
+    return jnp.where(finite, x, 0.0), jnp.where(finite, y, 0.0), ok

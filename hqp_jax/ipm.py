@@ -1,0 +1,265 @@
+r"""Fixed-iteration primal-dual interior-point solver (Mehrotra predictor–corrector).
+
+Same problem, record and status codes as :mod:`hqp_jax.qp`::
+
+    minimize    1/2 x' P x + q' x
+    subject to  l <= A x <= u          (l_i = u_i: equality; ±inf or |b| >= 1e20: no bound)
+
+with the same dual convention (``P x + q + A' y = 0``; ``y_i > 0`` at an upper bound, ``< 0``
+at a lower one). Why a second solver: ADMM is a first-order method — cheap iterations but slow
+on the ill-conditioned, degenerate level QPs of a torque cascade (``G = J M⁻¹`` squares the
+spread of the inertia matrix), where a fixed budget of a few hundred iterations often leaves the
+wrong active set and the polish cannot repair it. An interior-point method converges in a
+fixed, small number of Newton steps (25–40) to ~1e-10 whatever the conditioning, which is what a
+strict hierarchy needs (each level's optimum is pinned exactly for the levels below).
+
+Algorithm (per iteration, all shapes static): inequality rows ``G x + s = h`` with
+``G = [A; −A]`` on the finite upper / lower bounds, slacks ``s > 0``, multipliers ``z > 0``;
+equality rows ``E x = e`` with multipliers ``ν``. The Newton system is reduced to
+``(P + Gᵀ diag(z/s) G + δI) Δx + Eᵀ Δν = r`` (one n × n Cholesky per iteration, shared by the
+predictor and the corrector) and, when there are equality rows, a Schur complement
+``E H⁻¹ Eᵀ`` (one more Cholesky). Rows are normalized and the objective scaled before the
+iterations (the solution does not depend on it). Once the residuals and the complementarity gap
+are below ``tol`` the state is frozen (``jnp.where``), so the remaining iterations are no-ops and
+the output stays finite.
+
+Gradients: ``grad="unrolled"`` differentiates the iterations (exact derivative of what was
+computed; memory ∝ iters), ``grad="implicit"`` reuses :mod:`hqp_jax.qp`'s custom VJP through
+the KKT system of the identified active set (exact derivative of the converged solution; needs
+strict complementarity).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jax.scipy.linalg import cho_factor, cho_solve
+
+from hqp_jax import qp as qpmod
+from hqp_jax.qp import (
+    INF_BOUND,
+    MAX_ITER,
+    NON_FINITE,
+    PRIMAL_INFEASIBLE,
+    QP,
+    SOLVED,
+    QPSolution,
+    QPState,
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class IPMSettings:
+    """Static settings of the interior-point solver (hashable).
+
+    Attributes:
+        iters: Newton iterations (fixed, Python int >= 1).
+        tol: relative residual / gap below which the state is frozen.
+        delta: relative proximal regularization of the reduced Newton matrix.
+        step: fraction of the step to the boundary (0 < step < 1).
+        eps_abs, eps_rel: tolerances of the SOLVED status (OSQP's definitions, unscaled).
+        eps_prim_inf: tolerance of the primal-infeasibility certificate.
+        grad: ``"unrolled"`` or ``"implicit"``.
+    """
+
+    iters: int = 40
+    tol: float = 1e-13
+    delta: float = 1e-12
+    step: float = 0.99
+    eps_abs: float = 1e-7
+    eps_rel: float = 1e-7
+    eps_prim_inf: float = 1e-5
+    grad: str = "unrolled"
+
+    def __post_init__(self):
+        if not isinstance(self.iters, int) or isinstance(self.iters, bool) or self.iters < 1:
+            raise ValueError(f"IPMSettings.iters must be a Python int >= 1, got {self.iters!r}")
+        for name in ("tol", "delta", "eps_prim_inf"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"IPMSettings.{name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("eps_abs", "eps_rel"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"IPMSettings.{name} must be >= 0, got {getattr(self, name)!r}")
+        if not 0.0 < self.step < 1.0:
+            raise ValueError(f"IPMSettings.step must lie in (0, 1), got {self.step!r}")
+        if self.grad not in ("unrolled", "implicit"):
+            raise ValueError(f"IPMSettings.grad must be 'unrolled' or 'implicit', got {self.grad!r}")
+
+
+def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSolution:
+    qp = qpmod._cast(qp)
+    ok, qp, warm0 = qpmod._sanitize(qp, warm)
+    P, q, A, l, u = qp
+    n, m = q.shape[0], l.shape[0]
+    dtype = q.dtype
+    f64 = jnp.finfo(dtype).bits >= 64
+    tol = settings.tol if f64 else max(settings.tol, 1e-6)
+    l_fin = l > -INF_BOUND
+    u_fin = u < INF_BOUND
+    if eq_rows is None:
+        eq = (l == u) & l_fin & u_fin
+    else:
+        eq = jnp.zeros(m, bool).at[np.asarray(eq_rows, dtype=int)].set(True)
+    mu_ = u_fin & ~eq  # inequality rows with an upper bound
+    ml_ = l_fin & ~eq
+    # Row normalization and cost scaling (the solution is invariant).
+    rn = jnp.linalg.norm(A, axis=1)
+    r = jnp.where(rn > 0, 1.0 / jnp.where(rn > 0, rn, 1.0), 1.0)
+    An = r[:, None] * A
+    lf = jnp.where(l_fin, l, 0.0) * r
+    uf = jnp.where(u_fin, u, 0.0) * r
+    c = 1.0 / jnp.maximum(1.0, jnp.maximum(qpmod._inf_norm(P), qpmod._inf_norm(q)))
+    Pn, qn = c * P, c * q
+    fu, fl, fe = mu_.astype(dtype), ml_.astype(dtype), eq.astype(dtype)
+    n_ineq = jnp.maximum(1.0, jnp.sum(fu) + jnp.sum(fl))
+    has_eq = eq_rows is None or len(eq_rows) > 0
+    eye = jnp.eye(n, dtype=dtype)
+
+    x0 = warm0.x
+    Ax0 = An @ x0
+    s_u = jnp.where(mu_, jnp.maximum(uf - Ax0, 1.0), 1.0)
+    s_l = jnp.where(ml_, jnp.maximum(Ax0 - lf, 1.0), 1.0)
+    z_u, z_l = fu, fl
+    nu = jnp.zeros(m, dtype)
+
+    def residuals(x, s_u, s_l, z_u, z_l, nu):
+        Ax = An @ x
+        rd = Pn @ x + qn + An.T @ (z_u - z_l + fe * nu)
+        rpu = fu * (Ax + s_u - uf)
+        rpl = fl * (-Ax + s_l + lf)
+        re = fe * (Ax - lf)
+        return rd, rpu, rpl, re
+
+    def newton(x, s_u, s_l, z_u, z_l, rd, rpu, rpl, re, rcu, rcl, chol, S_chol):
+        # Δz = w (G Δx) + (z r_p − r_c) / s ; H Δx + Eᵀ Δν = −r_d − Gᵀ((z r_p − r_c)/s)
+        tu = fu * (z_u * rpu - rcu) / s_u
+        tl = fl * (z_l * rpl - rcl) / s_l
+        b1 = -rd - An.T @ (tu - tl)
+        Hb = cho_solve(chol, b1)
+        if has_eq:
+            AE = fe[:, None] * An
+            dnu = cho_solve(S_chol, AE @ Hb + re)
+            dnu = fe * dnu
+            dx = Hb - cho_solve(chol, AE.T @ dnu)
+        else:
+            dnu = jnp.zeros(m, dtype)
+            dx = Hb
+        Adx = An @ dx
+        ds_u = fu * (-rpu - Adx)
+        ds_l = fl * (-rpl + Adx)
+        dz_u = fu * ((z_u / s_u) * Adx + tu)
+        dz_l = fl * (-(z_l / s_l) * Adx + tl)
+        return dx, ds_u, ds_l, dz_u, dz_l, dnu
+
+    def max_step(v, dv, mask):
+        ratio = jnp.where((dv < 0) & (mask > 0), -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
+        return jnp.minimum(1.0, jnp.min(ratio, initial=jnp.inf))
+
+    def body(_, st):
+        x, s_u, s_l, z_u, z_l, nu, done = st
+        rd, rpu, rpl, re = residuals(x, s_u, s_l, z_u, z_l, nu)
+        gap = (jnp.sum(fu * s_u * z_u) + jnp.sum(fl * s_l * z_l)) / n_ineq
+        w = fu * z_u / s_u + fl * z_l / s_l
+        H = Pn + An.T @ (w[:, None] * An)
+        H = 0.5 * (H + H.T)
+        H = H + settings.delta * eye  # Pn is scaled to ‖Pn‖∞ ≤ 1: δ is absolute
+        chol = cho_factor(H, lower=True)
+        S_chol = None
+        if has_eq:
+            AE = fe[:, None] * An
+            S = AE @ cho_solve(chol, AE.T)
+            # Equality rows may be linearly dependent in the reduced space (e.g. hqp's
+            # dynamics rows after the null-space hand-over): a relative δ keeps the Schur
+            # complement definite; consistent dependent rows then get the min-norm Δν.
+            S = S + jnp.diag(1.0 - fe) + 1e-13 * (1.0 + jnp.max(jnp.diag(S))) * jnp.eye(m, dtype=dtype)
+            S_chol = cho_factor(0.5 * (S + S.T), lower=True)
+        # Predictor (affine scaling).
+        aff = newton(x, s_u, s_l, z_u, z_l, rd, rpu, rpl, re, s_u * z_u * fu, s_l * z_l * fl,
+                     chol, S_chol)
+        _, dsu_a, dsl_a, dzu_a, dzl_a, _ = aff
+        a_aff = jnp.minimum(
+            jnp.minimum(max_step(s_u, dsu_a, fu), max_step(s_l, dsl_a, fl)),
+            jnp.minimum(max_step(z_u, dzu_a, fu), max_step(z_l, dzl_a, fl)),
+        )
+        gap_aff = (jnp.sum(fu * (s_u + a_aff * dsu_a) * (z_u + a_aff * dzu_a))
+                   + jnp.sum(fl * (s_l + a_aff * dsl_a) * (z_l + a_aff * dzl_a))) / n_ineq
+        sigma = jnp.clip((gap_aff / jnp.maximum(gap, 1e-300)) ** 3, 0.0, 1.0)
+        # Corrector (Mehrotra): r_c = s z + Δs_aff Δz_aff − σ μ.
+        rcu = fu * (s_u * z_u + dsu_a * dzu_a - sigma * gap)
+        rcl = fl * (s_l * z_l + dsl_a * dzl_a - sigma * gap)
+        dx, dsu, dsl, dzu, dzl, dnu = newton(x, s_u, s_l, z_u, z_l, rd, rpu, rpl, re, rcu, rcl,
+                                            chol, S_chol)
+        a = jnp.minimum(1.0, settings.step * jnp.minimum(
+            jnp.minimum(max_step(s_u, dsu, fu), max_step(s_l, dsl, fl)),
+            jnp.minimum(max_step(z_u, dzu, fu), max_step(z_l, dzl, fl)),
+        ))
+        new = (x + a * dx, s_u + a * dsu, s_l + a * dsl, z_u + a * dzu, z_l + a * dzl,
+               nu + a * dnu)
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in new]))
+        keep = done | ~finite
+        new = tuple(jnp.where(keep, o, v) for o, v in zip((x, s_u, s_l, z_u, z_l, nu), new,
+                                                           strict=True))
+        rd2, rpu2, rpl2, re2 = residuals(*new)
+        gap2 = (jnp.sum(fu * new[1] * new[3]) + jnp.sum(fl * new[2] * new[4])) / n_ineq
+        scale = 1.0 + qpmod._inf_norm(qn) + qpmod._inf_norm(new[0])
+        res = jnp.maximum(jnp.maximum(qpmod._inf_norm(rd2), qpmod._inf_norm(rpu2)),
+                          jnp.maximum(qpmod._inf_norm(rpl2), qpmod._inf_norm(re2)))
+        conv = (res <= tol * scale) & (gap2 <= tol * scale)
+        return (*new, done | conv | ~finite)
+
+    st = (x0, s_u, s_l, z_u, z_l, nu, jnp.zeros((), bool))
+    x, s_u, s_l, z_u, z_l, nu, _ = lax.fori_loop(0, settings.iters, body, st)
+    # Back to the caller's scaling: y = ŷ r / c.
+    y = (z_u - z_l + fe * nu) * r / c
+    z = jnp.clip(A @ x, jnp.where(l_fin, l, -jnp.inf), jnp.where(u_fin, u, jnp.inf))
+    prim, dual, ptol, dtol = qpmod._residuals(qp, x, z, y)
+    solved = (prim <= settings.eps_abs + settings.eps_rel * ptol) & (
+        dual <= settings.eps_abs + settings.eps_rel * dtol)
+    ny = qpmod._inf_norm(y)
+    yn = y / jnp.maximum(ny, 1e-300)
+    cert = qpmod.ADMMSettings(eps_prim_inf=settings.eps_prim_inf)
+    pinf, _ = qpmod._certificates(qp, jnp.zeros_like(x), yn, cert)
+    status = jnp.where(~ok, NON_FINITE, jnp.where(
+        solved, SOLVED, jnp.where(pinf & (ny > 1e6), PRIMAL_INFEASIBLE, MAX_ITER)))
+    x = jnp.where(ok, x, warm0.x)
+    z = jnp.where(ok, z, warm0.z)
+    y = jnp.where(ok, y, warm0.y)
+    return QPSolution(x, z, y, jnp.where(ok, prim, 0.0), jnp.where(ok, dual, 0.0),
+                      status.astype(jnp.int32), jnp.zeros((), bool))
+
+
+def _implicit_fwd(settings, eq_rows, qp, warm):
+    sol = _core(settings, qp, warm, eq_rows)
+    return sol, (qp, sol, warm)
+
+
+def _implicit_bwd(settings, eq_rows, res, g):
+    return qpmod._solve_implicit_bwd(settings, res, g)
+
+
+_implicit = jax.custom_vjp(lambda s, e, qp, warm: _core(s, qp, warm, e), nondiff_argnums=(0, 1))
+_implicit.defvjp(_implicit_fwd, _implicit_bwd)
+
+
+def solve(qp: QP, settings: IPMSettings = IPMSettings(), warm: QPState | None = None,
+          eq_rows: tuple[int, ...] | None = None) -> QPSolution:
+    """Solve ``min ½xᵀPx + qᵀx s.t. l ≤ Ax ≤ u`` with a fixed number of Newton steps.
+
+    Args:
+        qp: the problem (see :class:`hqp_jax.qp.QP`).
+        settings: static :class:`IPMSettings`.
+        warm: optional start; only ``x`` is used (interior-point methods restart their slacks).
+        eq_rows: static indices of the equality rows; ``None`` detects ``l == u`` at run time
+            (then every row takes part in the Schur complement).
+
+    Returns:
+        :class:`hqp_jax.qp.QPSolution` (``polished`` is always False).
+    """
+    eq = None if eq_rows is None else tuple(int(i) for i in eq_rows)
+    if settings.grad == "implicit":
+        return _implicit(settings, eq, qp, warm)
+    return _core(settings, qp, warm, eq)
