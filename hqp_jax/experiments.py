@@ -30,7 +30,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from hqp_jax import controller, realtime, robot as robot_mod, scenarios, tasks, trajectory
+from hqp_jax import controller, realtime, scenarios, tasks, trajectory
+from hqp_jax import robot as robot_mod
 from hqp_jax.trace import Trace
 
 NAMES = ("gravity", "tracking", "compliance", "nullspace", "torque_limit")
@@ -60,12 +61,12 @@ def _params_fn(ctrl):
     return fn
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _robot():
     return robot_mod.load()
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _runner(formulation: str, nullspace: bool):
     """(ctrl, RealtimeController) compiled once per formulation and hierarchy."""
     rb = _robot()
@@ -155,7 +156,8 @@ def simulate(formulation: str, steps: int, ep_kwargs: dict, push=None, nullspace
         tau = rt.solve(x)
         if sh is not None:
             tau_s = sh.solve(x)
-            max_rel = max(max_rel, float(np.max(np.abs(tau - tau_s)) / max(1.0, np.max(np.abs(tau_s)))))
+            rel = float(np.max(np.abs(tau - tau_s)) / max(1.0, np.max(np.abs(tau_s))))
+            max_rel = max(max_rel, rel)
         rec["t"][k] = data.time
         rec["qpos"][k] = data.qpos
         rec["qvel"][k] = data.qvel

@@ -51,6 +51,8 @@ from hqp_jax.qp import (
     QPState,
 )
 
+_FLOOR = 1e-60  # lower bound of slacks, multipliers and the gap (far above subnormals)
+
 
 @dataclasses.dataclass(frozen=True)
 class IPMSettings:
@@ -66,7 +68,7 @@ class IPMSettings:
         grad: ``"unrolled"`` or ``"implicit"``.
     """
 
-    iters: int = 40
+    iters: int = 50
     tol: float = 1e-13
     delta: float = 1e-12
     step: float = 0.99
@@ -87,7 +89,8 @@ class IPMSettings:
         if not 0.0 < self.step < 1.0:
             raise ValueError(f"IPMSettings.step must lie in (0, 1), got {self.step!r}")
         if self.grad not in ("unrolled", "implicit"):
-            raise ValueError(f"IPMSettings.grad must be 'unrolled' or 'implicit', got {self.grad!r}")
+            raise ValueError(
+                f"IPMSettings.grad must be 'unrolled' or 'implicit', got {self.grad!r}")
 
 
 def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSolution:
@@ -124,14 +127,20 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
     s_u = jnp.where(mu_, jnp.maximum(uf - Ax0, 1.0), 1.0)
     s_l = jnp.where(ml_, jnp.maximum(Ax0 - lf, 1.0), 1.0)
     z_u, z_l = fu, fl
-    nu = jnp.zeros(m, dtype)
+    # Equality rows enter through a static selection (only the listed rows when eq_rows is
+    # given, so the Schur complement is k × k, not m × m).
+    Sel = np.eye(m)[np.asarray(eq_rows, dtype=int)] if eq_rows is not None else np.eye(m)
+    Sel = jnp.asarray(Sel, dtype)
+    k_eq = Sel.shape[0]
+    fe_k = Sel @ fe
+    nu = jnp.zeros(k_eq, dtype)
 
     def residuals(x, s_u, s_l, z_u, z_l, nu):
         Ax = An @ x
-        rd = Pn @ x + qn + An.T @ (z_u - z_l + fe * nu)
+        rd = Pn @ x + qn + An.T @ (z_u - z_l + fe * (Sel.T @ nu))
         rpu = fu * (Ax + s_u - uf)
         rpl = fl * (-Ax + s_l + lf)
-        re = fe * (Ax - lf)
+        re = Sel @ (fe * (Ax - lf))
         return rd, rpu, rpl, re
 
     def newton(x, s_u, s_l, z_u, z_l, rd, rpu, rpl, re, rcu, rcl, chol, S_chol):
@@ -141,12 +150,11 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
         b1 = -rd - An.T @ (tu - tl)
         Hb = cho_solve(chol, b1)
         if has_eq:
-            AE = fe[:, None] * An
-            dnu = cho_solve(S_chol, AE @ Hb + re)
-            dnu = fe * dnu
+            AE = Sel @ (fe[:, None] * An)
+            dnu = fe_k * cho_solve(S_chol, AE @ Hb + re)
             dx = Hb - cho_solve(chol, AE.T @ dnu)
         else:
-            dnu = jnp.zeros(m, dtype)
+            dnu = jnp.zeros(k_eq, dtype)
             dx = Hb
         Adx = An @ dx
         ds_u = fu * (-rpu - Adx)
@@ -170,12 +178,13 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
         chol = cho_factor(H, lower=True)
         S_chol = None
         if has_eq:
-            AE = fe[:, None] * An
+            AE = Sel @ (fe[:, None] * An)
             S = AE @ cho_solve(chol, AE.T)
             # Equality rows may be linearly dependent in the reduced space (e.g. hqp's
             # dynamics rows after the null-space hand-over): a relative δ keeps the Schur
             # complement definite; consistent dependent rows then get the min-norm Δν.
-            S = S + jnp.diag(1.0 - fe) + 1e-13 * (1.0 + jnp.max(jnp.diag(S))) * jnp.eye(m, dtype=dtype)
+            S = S + jnp.diag(1.0 - fe_k) + 1e-13 * (1.0 + jnp.max(jnp.diag(S))) * jnp.eye(
+                k_eq, dtype=dtype)
             S_chol = cho_factor(0.5 * (S + S.T), lower=True)
         # Predictor (affine scaling).
         aff = newton(x, s_u, s_l, z_u, z_l, rd, rpu, rpl, re, s_u * z_u * fu, s_l * z_l * fl,
@@ -187,7 +196,9 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
         )
         gap_aff = (jnp.sum(fu * (s_u + a_aff * dsu_a) * (z_u + a_aff * dzu_a))
                    + jnp.sum(fl * (s_l + a_aff * dsl_a) * (z_l + a_aff * dzl_a))) / n_ineq
-        sigma = jnp.clip((gap_aff / jnp.maximum(gap, 1e-300)) ** 3, 0.0, 1.0)
+        # Ratios and slacks are floored: once converged, s, z and the gap keep shrinking
+        # geometrically and would reach subnormal numbers, which are ~100× slower on a CPU.
+        sigma = jnp.clip(gap_aff / jnp.maximum(gap, _FLOOR), 1e-12, 1.0) ** 3
         # Corrector (Mehrotra): r_c = s z + Δs_aff Δz_aff − σ μ.
         rcu = fu * (s_u * z_u + dsu_a * dzu_a - sigma * gap)
         rcl = fl * (s_l * z_l + dsl_a * dzl_a - sigma * gap)
@@ -199,6 +210,8 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
         ))
         new = (x + a * dx, s_u + a * dsu, s_l + a * dsl, z_u + a * dzu, z_l + a * dzl,
                nu + a * dnu)
+        new = (new[0], jnp.maximum(new[1], _FLOOR), jnp.maximum(new[2], _FLOOR),
+               jnp.maximum(new[3], _FLOOR), jnp.maximum(new[4], _FLOOR), new[5])
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in new]))
         keep = done | ~finite
         new = tuple(jnp.where(keep, o, v) for o, v in zip((x, s_u, s_l, z_u, z_l, nu), new,
@@ -214,7 +227,7 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
     st = (x0, s_u, s_l, z_u, z_l, nu, jnp.zeros((), bool))
     x, s_u, s_l, z_u, z_l, nu, _ = lax.fori_loop(0, settings.iters, body, st)
     # Back to the caller's scaling: y = ŷ r / c.
-    y = (z_u - z_l + fe * nu) * r / c
+    y = (z_u - z_l + fe * (Sel.T @ nu)) * r / c
     z = jnp.clip(A @ x, jnp.where(l_fin, l, -jnp.inf), jnp.where(u_fin, u, jnp.inf))
     prim, dual, ptol, dtol = qpmod._residuals(qp, x, z, y)
     solved = (prim <= settings.eps_abs + settings.eps_rel * ptol) & (

@@ -612,28 +612,29 @@ def warm_state(sol: QPSolution) -> QPState:
 
 
 def active_set_solve(
-    qp: QP, lower: Array, upper: Array, iters: int = 8, rho: float = 1e8, delta: float = 1e-10
+    qp: QP, lower: Array, upper: Array, refine: int = 3, delta: float = 1e-10
 ) -> tuple[Array, Array, Array]:
     """Solve the QP on a *guessed* active set and certify the result.
 
     The rows in ``lower`` / ``upper`` (and every equality row) are held at their bounds; the
-    equality-constrained QP is solved by the proximal method of multipliers with penalty
-    ``rho`` (relative to ‖P‖) and one explicit (n, n) inverse, ``iters`` refinement steps
-    (static). The candidate is certified optimal for the full QP when it satisfies all rows,
-    the dual residual is small and the multipliers have the right signs (the KKT conditions,
-    at ``1e-9`` relative in float64 / ``1e-4`` in float32).
+    equality-constrained QP is solved through its KKT system
+    ``[[P, Awᵀ], [Aw, −(1 − w)]] [x; y] = [−q; b_w]`` (inactive rows get ``y = 0``), regularized
+    by ``delta`` (relative) and refined ``refine`` times against the unregularized matrix
+    (one LU factorization). The candidate is certified optimal for the full QP when it satisfies
+    all rows, the dual residual is small and the multipliers have the right signs (the KKT
+    conditions, at ``1e-9`` relative in float64 / ``1e-4`` in float32).
 
     Args:
         qp: the problem.
         lower, upper: (m,) bool guesses of the rows at their lower / upper bound.
-        iters, rho, delta: static refinement parameters.
+        refine, delta: static refinement parameters.
 
     Returns:
         (x, y, certified): the candidate, its multipliers (OSQP sign convention) and whether
         it is a KKT point of the full problem.
     """
     P, q, A, l, u = _cast(qp)
-    n, m = q.shape[0], l.shape[0]
+    n = q.shape[0]
     dtype = q.dtype
     f64 = jnp.finfo(dtype).bits >= 64
     tol = 1e-9 if f64 else 1e-4
@@ -643,19 +644,17 @@ def active_set_solve(
     upper = upper & u_fin & ~lower
     act = (lower | upper).astype(dtype)
     b = jnp.where(lower, jnp.where(l_fin, l, 0.0), jnp.where(upper, jnp.where(u_fin, u, 0.0), 0.0))
-    scale = jnp.maximum(1.0, jnp.maximum(_inf_norm(P), _inf_norm(A) ** 2))
-    r, d = rho * scale, delta * scale
+    scale = jnp.maximum(1.0, jnp.maximum(_inf_norm(P), _inf_norm(A)))
     Aw = act[:, None] * A
-    K = P + d * jnp.eye(n, dtype=dtype) + r * (Aw.T @ Aw)
-    Kinv = cho_solve(cho_factor(0.5 * (K + K.T), lower=True), jnp.eye(n, dtype=dtype))
-
-    def body(_, xy):
-        x, y = xy
-        x = Kinv @ (d * x + r * (Aw.T @ b) - q - Aw.T @ y)
-        y = act * (y + r * (A @ x - b))
-        return x, y
-
-    x, y = lax.fori_loop(0, iters, body, (jnp.zeros(n, dtype), jnp.zeros(m, dtype)))
+    K0 = jnp.block([[P, Aw.T], [Aw, -jnp.diag(1.0 - act)]])
+    reg = delta * scale
+    Kr = K0 + jnp.diag(jnp.concatenate([jnp.full(n, reg, dtype), -reg * act]))
+    rhs = jnp.concatenate([-q, act * b])
+    lu = jax.scipy.linalg.lu_factor(Kr)
+    w = jax.scipy.linalg.lu_solve(lu, rhs)
+    for _ in range(refine):
+        w = w + jax.scipy.linalg.lu_solve(lu, rhs - K0 @ w)
+    x, y = w[:n], act * w[n:]
     Ax = A @ x
     rs = 1.0 + jnp.maximum(_inf_norm(jnp.where(l_fin, l, 0.0)), _inf_norm(jnp.where(u_fin, u, 0.0)))
     feas = jnp.all((Ax >= jnp.where(l_fin, l, -jnp.inf) - tol * rs)
