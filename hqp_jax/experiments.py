@@ -188,8 +188,15 @@ def simulate(formulation: str, steps: int, ep_kwargs: dict, push=None, nullspace
 def run(name: str, steps: int | None = None, formulation: str = "rhqp", robot=None):
     """Run one experiment by name with default settings; returns its Trace (for viz)."""
     del robot
-    trace, _ = EXPERIMENTS[name](steps=steps, formulation=formulation)
-    return trace[formulation] if isinstance(trace, dict) else trace
+    if name not in EXPERIMENTS:
+        raise ValueError(f"unknown experiment {name!r}; choose from {NAMES}")
+    if name == "tracking":
+        trace, _ = tracking(steps=steps, methods=(formulation,))
+    else:
+        trace, _ = EXPERIMENTS[name](steps=steps, formulation=formulation)
+    if isinstance(trace, dict):
+        return trace.get(formulation, trace.get("limited"))
+    return trace
 
 
 def _mm(x) -> float:

@@ -21,6 +21,9 @@ import time
 
 def run_experiment(name: str, robot):
     """Run the named experiment and return its ``Trace`` (``hqp_jax.experiments.run``)."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # the experiments run the float64 CPU path
     try:
         from hqp_jax import experiments
     except ImportError as e:

@@ -66,7 +66,20 @@ def random_params(ctrl, terms, seed, tight=True):
 
 
 def batched(ctrl):
-    return jax.jit(jax.vmap(lambda t, p: ctrl.control(t, p)))
+    """Solve a batch state by state with one jitted single-instance function.
+
+    (On this 2-core XLA:CPU a vmapped batch of the cascade — batched LAPACK calls inside the
+    fixed-iteration loops — can deadlock on the shared thread pool, DESIGN §5; one compiled
+    single-instance call per state is also faster here.)"""
+    f = jax.jit(lambda t, p: ctrl.control(t, p))
+
+    def run(terms, params):
+        n = terms.q.shape[0]
+        outs = [f(jax.tree.map(lambda a: a[i], terms), jax.tree.map(lambda a: a[i], params))
+                for i in range(n)]
+        return jax.tree.map(lambda *a: jnp.stack(a), *outs)
+
+    return run
 
 
 def config(formulation, **kw):
