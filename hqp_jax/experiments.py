@@ -204,29 +204,37 @@ def _mm(x) -> float:
 
 
 def gravity(steps=None, formulation="rhqp"):
-    """Hold 1 s, push the left forearm with 20 N for 0.5 s, then let go for the rest."""
+    """Hold still, push the left elbow with 10 N for 0.3 s, let go.
+
+    Run twice: as in the paper (ẍ_d,1 = ẍ_d,2 = 0: the robot floats as if weightless, so after
+    the push it keeps the momentum the push gave it — only the model's small joint damping
+    dissipates it; on the real robot friction and the person stop it), and with the paper's
+    damping gains but no stiffness (level 1 kp = 0, kv = 5; level 2 kvj = 10), where it
+    yields to the push and comes to rest.
+    """
     T = steps or 4000
-    t_push = (0.3 * T / 1000.0, 0.45 * T / 1000.0)
-    kw = dict(amplitude=0.0, angle=0.0, kp=0.0, kv=0.0, kvj=0.0)
-    push = ("left_elbow_link", np.array([0.0, 20.0, 0.0]), *t_push)
-    tr, _ = simulate(formulation, T, kw, push=push)
+    t_push = (0.25 * T / 1000.0, 0.25 * T / 1000.0 + 0.3)
+    push = ("left_elbow_link", np.array([0.0, 10.0, 0.0]), *t_push)
     i0 = int(t_push[0] * 1000)
-    ee = tr.ee_pos
-    drift = np.max(np.linalg.norm(ee[:i0] - ee[0], axis=-1))
-    disp = np.max(np.linalg.norm(ee - ee[0], axis=-1))
-    speed = np.max(np.abs(tr.qvel[-1]))
-    fig = {"gravity_drift_mm": _mm(drift), "gravity_push_displacement_mm": _mm(disp),
-           "gravity_final_joint_speed_rad_s": float(speed),
-           "gravity_peak_joint_speed_rad_s": float(np.max(np.abs(tr.qvel)))}
-    return tr, fig
+    fig, traces = {}, {}
+    for tag, kv, kvj in (("", 0.0, 0.0), ("damped_", 5.0, 10.0)):
+        kw = dict(amplitude=0.0, angle=0.0, kp=0.0, kv=kv, kvj=kvj)
+        tr, _ = simulate(formulation, T, kw, push=push)
+        ee = tr.ee_pos
+        fig[f"gravity_{tag}drift_mm"] = _mm(np.max(np.linalg.norm(ee[:i0] - ee[0], axis=-1)))
+        fig[f"gravity_{tag}push_displacement_mm"] = _mm(
+            np.max(np.linalg.norm(ee - ee[0], axis=-1)))
+        fig[f"gravity_{tag}final_joint_speed_rad_s"] = float(np.max(np.abs(tr.qvel[-1])))
+        traces[tag or "zero_accel"] = tr
+    return traces["zero_accel"], fig
 
 
 def tracking(steps=None, formulation="rhqp", methods=("rhqp", "hqp", "osf"),
-             wrist_limit=None, amplitude=0.1, angle=0.4, passive=False):
-    """Both hands track the spline loop (4 s) with each method; rhqp's loop also solves hqp
-    on the same states to measure their torque difference."""
-    T = steps or 4000
-    kw = dict(amplitude=amplitude, angle=angle, duration=T / 1000.0, wrist_limit=wrist_limit)
+             wrist_limit=None, amplitude=0.1, angle=0.4, passive=False, duration=4.0):
+    """Both hands track the spline loop (``duration`` s; a shorter run covers part of it) with
+    each method; rhqp's loop also solves hqp on the same states to compare their torques."""
+    T = steps or int(duration * 1000)
+    kw = dict(amplitude=amplitude, angle=angle, duration=duration, wrist_limit=wrist_limit)
     traces, fig = {}, {}
     for meth in methods:
         shadow = "hqp" if (meth == "rhqp" and "hqp" in methods) else None
@@ -276,8 +284,10 @@ def torque_limit(steps=None, formulation="rhqp"):
     'desired' torque of the paper's Fig. 8."""
     # A faster, larger orientation loop than experiment 2 (2 s, 1.2 rad) so that the wrist
     # pitch needs more than the limit: the bound is active for part of the run.
+    # The controller compensates the model's known joint damping here (passive=True), so the
+    # tracking error shows the limit's effect alone.
     T = steps or 2000
-    kw = dict(methods=(formulation,), amplitude=0.1, angle=1.2)
+    kw = dict(methods=(formulation,), amplitude=0.1, angle=1.2, passive=True, duration=2.0)
     limited, fig_l = tracking(T, wrist_limit=WRIST_PITCH_LIMIT, **kw)
     free, fig_f = tracking(T, **kw)
     rb = _robot()

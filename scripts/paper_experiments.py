@@ -118,7 +118,7 @@ def main(argv=None):
         tr, fig = experiments.gravity(steps=steps(4000))
         summary.update(fig)
         tr.save(out / "trace_gravity.npz")
-        plot_displacement(tr, out, "gravity", "gravity compensation, 20 N push on the left elbow")
+        plot_displacement(tr, out, "gravity", "ẍ_d = 0, 10 N push on the left elbow")
     if "tracking" in args.only:
         traces, fig = experiments.tracking(steps=steps(4000))
         summary["tracking_max_err_mm"] = {m: {a: fig[f"tracking_max_err_mm/{m}/{a}"]
@@ -138,7 +138,9 @@ def main(argv=None):
         tr.save(out / "trace_compliance.npz")
         plot_displacement(tr, out, "compliance", "compliance: 15 N on the left elbow")
     if "nullspace" in args.only:
-        tr, fig = experiments.nullspace(steps=steps(4000))
+        # Always full length: the 0 → 45° reference takes 3 s, and a faster one would be a
+        # different (harder) experiment.
+        tr, fig = experiments.nullspace(steps=4000)
         summary.update(fig)
         tr.save(out / "trace_nullspace.npz")
         dofs = [tr.dof_names.index(n) for n in ("left_shoulder_yaw", "right_shoulder_yaw")]
