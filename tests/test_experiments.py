@@ -13,11 +13,13 @@ import pytest
 @pytest.fixture(scope="module")
 def summary(tmp_path_factory):
     out = tmp_path_factory.mktemp("paper")
-    cmd = [sys.executable, "scripts/paper_experiments.py", "--out", str(out), "--steps-scale", "0.5"]
+    cmd = [sys.executable, "scripts/paper_experiments.py", "--out", str(out),
+           "--steps-scale", "0.5"]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=1100)
     assert res.returncode == 0, res.stderr[-3000:]
-    for name in ("fig4_tracking_errors.png", "fig5_error_norms.png", "fig8_wrist_pitch_torque.png",
-                 "gravity.png", "compliance.png", "nullspace.png"):
+    figures = ("fig4_tracking_errors.png", "fig5_error_norms.png", "fig8_wrist_pitch_torque.png",
+               "gravity.png", "compliance.png", "nullspace.png")
+    for name in figures:
         assert (out / name).stat().st_size > 1000, name
     return json.loads((out / "summary.json").read_text())
 
