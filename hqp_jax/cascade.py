@@ -59,6 +59,7 @@ REGULARIZATIONS = ("torque", "accel")
 # Status bits of CascadeInfo.status (0 = all good).
 OK = 0
 NON_FINITE_INPUT = 1  # non-finite terms/targets/gains/bounds: the fallback torque was returned
+# (INFEASIBLE with the fallback torque: torque bounds with lower > upper were passed.)
 QP_NOT_SOLVED = 2  # some level's QP did not reach tolerance (see per-level status)
 CLIPPED = 4  # the safety clip changed τ by more than clip_tol
 INFEASIBLE = 8  # some level's QP reported primal infeasibility (bounds contradictory)
@@ -401,7 +402,9 @@ def solve(
     nv = terms.M.shape[0]
     if state is None:
         state = init_state(config, nv, [r.A.shape[0] for r in levels])
-    ok = _finite((terms, levels, bounds)) & jnp.all(bounds.tau_min <= bounds.tau_max)
+    finite = _finite((terms, levels, bounds))
+    ordered = jnp.all(bounds.tau_min <= bounds.tau_max)
+    ok = finite & ordered
     safe_terms, safe_levels, safe_bounds = _sanitize((terms, levels, bounds))
     # A sanitized M may be singular: keep the solve well defined, the result is discarded.
     M = jnp.where(ok, safe_terms.M, jnp.eye(nv, dtype=terms.M.dtype))
@@ -419,11 +422,14 @@ def solve(
     clip = jnp.max(jnp.abs(tau_clip - tau_c))
     tau = jnp.where(ok, tau_clip, fallback)
     qdd = jnp.linalg.solve(M, tau - safe_terms.h)
-    status = jnp.where(ok, OK, NON_FINITE_INPUT)
-    status |= jnp.where(clip > config.clip_tol, CLIPPED, OK)
+    status = jnp.where(clip > config.clip_tol, CLIPPED, OK)
     for li in info_levels:
         status |= jnp.where(li.status == qpsolve.SOLVED, OK, QP_NOT_SOLVED)
         status |= jnp.where(li.status == qpsolve.PRIMAL_INFEASIBLE, INFEASIBLE, OK)
+    # When the fallback torque is returned, the bits of the discarded solve do not apply:
+    # report why the input was rejected instead.
+    rejected = jnp.where(finite, OK, NON_FINITE_INPUT) | jnp.where(ordered, OK, INFEASIBLE)
+    status = jnp.where(ok, status, rejected)
     # Slack of every task level at the returned torque: w_k = b_k − A_k q̈.
     info_levels = tuple(
         li._replace(slack=r.b - r.A @ qdd) if k < len(levels) else li

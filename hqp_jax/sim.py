@@ -325,35 +325,25 @@ def rollout(
             n_nf + ((status & nonfinite_in) != 0).astype(jnp.int32),
             bad | ~finite,
         )
-        rec = {}
-        for name in traces:
-            if name == "t":
-                rec[name] = t
-            elif name == "qpos":
-                rec[name] = d.qpos
-            elif name == "qvel":
-                rec[name] = d.qvel
-            elif name == "tau":
-                rec[name] = tau
-            elif name == "ee_pos":
-                rec[name] = terms.pos
-            elif name == "ee_rot":
-                rec[name] = terms.rot
-            elif name == "ee_pos_des":
-                rec[name] = pos_des
-            elif name == "ee_rot_des":
-                rec[name] = rot_des
-            elif name == "ee_err":
-                rec[name] = err
-            elif name == "status":
-                rec[name] = status
-            elif name == "prim_res":
-                rec[name] = prim.astype(dtype)
-            elif name == "slack_norm":
-                k_task = len(ctrl.levels)
-                rec[name] = jnp.stack(
-                    [jnp.linalg.norm(li.slack) for li in info.levels[:k_task]]
-                ) if info.levels else jnp.zeros(k_task, dtype)
+        # Lazily evaluated recorders: only the requested traces are built.
+        k_task = len(ctrl.levels)
+        recorders = {
+            "t": lambda: t,
+            "qpos": lambda: d.qpos,
+            "qvel": lambda: d.qvel,
+            "tau": lambda: tau,
+            "ee_pos": lambda: terms.pos,
+            "ee_rot": lambda: terms.rot,
+            "ee_pos_des": lambda: pos_des,
+            "ee_rot_des": lambda: rot_des,
+            "ee_err": lambda: err,
+            "status": lambda: status,
+            "prim_res": lambda: prim.astype(dtype),
+            "slack_norm": lambda: jnp.stack(
+                [jnp.linalg.norm(li.slack) for li in info.levels[:k_task]]
+            ) if info.levels else jnp.zeros(k_task, dtype),
+        }
+        rec = {name: recorders[name]() for name in traces}
         return (d_next, cstate, acc), rec
 
     (d_end, _, acc), rec = jax.lax.scan(body, (d0, state0, acc0), jnp.arange(steps))

@@ -6,8 +6,6 @@ orientation-error rate, hand-computed numpy task rows, and central finite differ
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,21 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from hqp_jax import math as so3
 from hqp_jax import tasks
-
-try:
-    from hqp_jax.dynamics import Terms
-except ImportError:  # pragma: no cover - only before dynamics.py exists
-
-    class Terms(NamedTuple):
-        q: jax.Array
-        qd: jax.Array
-        M: jax.Array
-        h: jax.Array
-        J: jax.Array
-        Jdqd: jax.Array
-        pos: jax.Array
-        rot: jax.Array
-        vel: jax.Array
+from hqp_jax.dynamics import Terms
 
 
 def _random_rot(rng: np.random.Generator) -> np.ndarray:

@@ -1,0 +1,477 @@
+"""Reliability of one control step under hostile input (float64; tolerances stated per test).
+
+The contract of :func:`hqp_jax.cascade.solve` is that whatever the input — states far outside
+the joint ranges, huge gains, torque limits too tight to hold gravity, NaN / inf anywhere,
+contradictory limits, kinematic singularities — the returned torque is finite and inside the
+torque box ``τ̲ ≤ τ ≤ τ̄``, the status bits say what went wrong, and the returned warm start
+does not poison the next step. The oracles are those invariants themselves (plus, for the
+strict-priority property, a second run of the same step with other level-2 gains).
+
+One jitted single-instance step per formulation is compiled once per module and reused (on
+this 2-core XLA:CPU a vmapped cascade can deadlock; see tests/test_cascade.py). Hypothesis
+runs ``HQP_FUZZ_EXAMPLES`` examples per property (default 30, derandomized for CI; set e.g.
+``HQP_FUZZ_EXAMPLES=2000`` for a long fuzzing run).
+"""
+
+import os
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from hqp_jax import cascade, controller, dynamics, ipm, robot, tasks
+
+ROBOT = robot.load()
+NV = ROBOT.nv
+FORMULATIONS = ("rhqp", "hqp", "osf")
+CTRLS = {f: controller.paper_controller(ROBOT, f) for f in FORMULATIONS}
+FUZZ_EXAMPLES = int(os.environ.get("HQP_FUZZ_EXAMPLES", "30"))
+FUZZ = settings(
+    max_examples=FUZZ_EXAMPLES,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
+BOUND_TOL = 1e-9  # [N m | N]: the torque box must hold to round-off
+JNT_LO, JNT_HI = ROBOT.model.jnt_range[:, 0], ROBOT.model.jnt_range[:, 1]
+_STEPS: dict = {}
+PRIORITY_CHECKED: dict = {}  # formulation -> examples where the priority property was checked
+
+
+def step(formulation):
+    """The jitted ``control(terms, params, state)`` of a formulation, compiled once per module
+    (the same shapes and dtypes every call, so there is no retrace)."""
+    if formulation not in _STEPS:
+        _STEPS[formulation] = jax.jit(CTRLS[formulation].control)
+    return _STEPS[formulation]
+
+
+def terms_at(q, qd):
+    """Dynamics terms through C MuJoCo at (q, qd), copied out of MuJoCo's buffers."""
+    d = mujoco.MjData(ROBOT.model)
+    d.qpos[:] = q
+    d.qvel[:] = qd
+    return jax.tree.map(lambda a: jnp.asarray(np.copy(a)), dynamics.mujoco_terms(ROBOT, d))
+
+
+def make_params(ctrl, t, offset=None, kp=100.0, kv=5.0, kvj=10.0, scale=None, qdd=200.0):
+    """Hold-pose params with frame targets shifted by ``offset`` (nf, 3) [m], the given gains,
+    torque limits ``scale ·`` the robot's (per joint) and ``±qdd`` acceleration limits."""
+    p = ctrl.default_params(t, kp=kp, kv=kv, kvj=kvj)
+    if offset is not None:
+        lv1 = tuple(tg._replace(pos=tg.pos + jnp.asarray(offset[i]))
+                    for i, tg in enumerate(p.targets[0]))
+        p = p._replace(targets=(lv1, *p.targets[1:]))
+    scale = np.ones(NV) if scale is None else np.asarray(scale, float)
+    qdd = np.broadcast_to(np.asarray(qdd, float), (NV,))
+    b = p.bounds._replace(
+        tau_min=jnp.asarray(ROBOT.tau_min * scale),
+        tau_max=jnp.asarray(ROBOT.tau_max * scale),
+        qdd_min=jnp.asarray(-qdd),
+        qdd_max=jnp.asarray(qdd.copy()),
+    )
+    return p._replace(bounds=b)
+
+
+def assert_safe_torque(tau, bounds):
+    """τ finite and inside the finite parts of [τ̲, τ̄] to BOUND_TOL: per joint, both limits
+    finite → τ_i between them (for a contradictory pair τ̲_i > τ̄_i, between the two numbers);
+    one finite → that side only; none → no constraint."""
+    tau = np.asarray(tau)
+    lo, hi = np.asarray(bounds.tau_min), np.asarray(bounds.tau_max)
+    assert tau.shape == (NV,)
+    assert np.all(np.isfinite(tau)), tau
+    both = np.isfinite(lo) & np.isfinite(hi)
+    a = np.where(both, np.minimum(lo, hi), np.where(np.isfinite(lo), lo, -np.inf))
+    b = np.where(both, np.maximum(lo, hi), np.where(np.isfinite(hi), hi, np.inf))
+    assert np.all(tau >= a - BOUND_TOL), (tau - a).min()
+    assert np.all(tau <= b + BOUND_TOL), (tau - b).max()
+
+
+def assert_finite_tree(tree):
+    for leaf in jax.tree.leaves(tree):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+
+
+def status_of(info) -> int:
+    s = np.asarray(info.status)
+    assert s.shape == () and np.issubdtype(s.dtype, np.integer), (s.shape, s.dtype)
+    s = int(s)
+    assert 0 <= s < 16, s  # only the four documented bits
+    return s
+
+
+# ---------------------------------------------------------------------------------------------
+# 1. Property fuzz
+
+
+def _vec(lo, hi):
+    return hnp.arrays(np.float64, NV, elements=st.floats(lo, hi, allow_nan=False))
+
+
+@st.composite
+def hostile_inputs(draw, mild=False):
+    """Joint states in and up to 2 rad / 0.3 m outside the joint ranges, velocities up to
+    ±20 rad/s, target offsets up to 1 m, gains 0..1e4, torque-limit scales 0.01..1 per joint
+    (0.01 cannot hold the arms against gravity), acceleration limits 0.1..1e3.
+
+    ``mild``: inside the joint ranges, |q̇| ≤ 1, offsets ≤ 3 cm, gains ≤ 300, scales 0.5..1,
+    acceleration limits 50..1e3 — where level 1 is often feasible (for the priority test)."""
+    u = draw(_vec(0.1, 0.9) if mild else _vec(-0.4, 1.4))  # <0 or >1 is outside the range
+    q = JNT_LO + u * (JNT_HI - JNT_LO)
+    out = np.r_[0.3, np.full(NV - 1, 2.0)]  # [m] for the lift, [rad] for the arm joints
+    q = np.clip(q, JNT_LO - out, JNT_HI + out)
+    qd = draw(_vec(-1.0, 1.0) if mild else _vec(-20.0, 20.0))
+    r = 0.03 if mild else 1.0
+    offset = draw(hnp.arrays(np.float64, (ROBOT.nf, 3), elements=st.floats(-r, r)))
+    gain = st.floats(0.0, 300.0 if mild else 1e4)
+    kp, kv, kvj = draw(gain), draw(gain), draw(gain)
+    scale = draw(_vec(0.5, 1.0) if mild else _vec(0.01, 1.0))
+    qdd = draw(st.floats(50.0, 1e3) if mild else st.floats(0.1, 1e3))
+    return q, qd, offset, kp, kv, kvj, scale, qdd
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("formulation", FORMULATIONS)
+@FUZZ
+@given(inp=hostile_inputs())
+def test_fuzz_torque_is_finite_and_bounded(formulation, inp):
+    """τ finite and in [τ̲, τ̄] to 1e-9 N m; status an int of documented bits; without the
+    NON_FINITE bit every task level's slack is finite (hqp/rhqp; osf reports no levels)."""
+    q, qd, offset, kp, kv, kvj, scale, qdd = inp
+    ctrl = CTRLS[formulation]
+    t = terms_at(q, qd)
+    p = make_params(ctrl, t, offset, kp, kv, kvj, scale, qdd)
+    tau, info, state = step(formulation)(t, p, ctrl.init_state())
+    assert_safe_torque(tau, p.bounds)
+    s = status_of(info)
+    assert not s & cascade.NON_FINITE_INPUT  # every input here is finite
+    for li in info.levels[:-1]:
+        assert np.all(np.isfinite(np.asarray(li.slack)))
+    assert_finite_tree(state)
+    assert np.isfinite(float(info.clip))
+
+
+@FUZZ
+@given(inp=hostile_inputs(mild=True), kvj2=st.floats(0.0, 1e4))
+def _priority_property(formulation, inp, kvj2):
+    q, qd, offset, kp, kv, kvj, scale, qdd = inp
+    ctrl = CTRLS[formulation]
+    t = terms_at(q, qd)
+    p = make_params(ctrl, t, offset, kp, kv, kvj, scale, qdd)
+    tau, info, _ = step(formulation)(t, p, ctrl.init_state())
+    tau, lo, hi = (np.asarray(x) for x in (tau, p.bounds.tau_min, p.bounds.tau_max))
+    margin = 1e-6 * np.abs(hi)
+    feasible = (
+        status_of(info) == cascade.OK
+        and float(jnp.linalg.norm(info.levels[0].slack)) <= 1e-8
+        and np.all(tau > lo + margin) and np.all(tau < hi - margin)
+    )
+    PRIORITY_CHECKED[formulation] = PRIORITY_CHECKED.get(formulation, 0) + int(feasible)
+    if not feasible:
+        return
+    p2 = p._replace(gains=(p.gains[0], jax.tree.map(lambda g: jnp.full_like(g, kvj2),
+                                                      p.gains[1])))
+    tau2, info2, _ = step(formulation)(t, p2, ctrl.init_state())
+    assert_safe_torque(tau2, p2.bounds)
+    A1 = np.asarray(ctrl.rows(t, p)[0].A)
+    a1, a1b = A1 @ np.asarray(info.qdd), A1 @ np.asarray(info2.qdd)
+    err = np.max(np.abs(a1 - a1b)) / max(1.0, np.max(np.abs(a1)))
+    assert err <= 1e-6, err
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("formulation", ["rhqp", "hqp"])
+def test_fuzz_level_2_gains_do_not_move_level_1(formulation):
+    """Strict priority under fuzz: where level 1 is feasible (‖w_1‖ ≤ 1e-8), no torque bound is
+    active (margin 1e-6 · |τ̄|) and the step reports OK, changing the level-2 damping gain
+    leaves the level-1 task accelerations A_1 q̈ unchanged to 1e-6 · max(1, |A_1 q̈|). At least
+    a fifth of the examples must reach the comparison (else the property is vacuous)."""
+    PRIORITY_CHECKED[formulation] = 0
+    _priority_property(formulation)
+    assert PRIORITY_CHECKED[formulation] >= max(1, FUZZ_EXAMPLES // 5), PRIORITY_CHECKED
+
+
+# ---------------------------------------------------------------------------------------------
+# 2. Non-finite input
+
+
+def _clean(formulation):
+    ctrl = CTRLS[formulation]
+    rng = np.random.default_rng(1)
+    q = np.clip(ROBOT.home + rng.normal(scale=0.3, size=NV), JNT_LO, JNT_HI)
+    t = terms_at(q, rng.normal(scale=0.5, size=NV))
+    p = make_params(ctrl, t, offset=np.full((ROBOT.nf, 3), 0.02))
+    return ctrl, t, p
+
+
+def _poison(name, t, p, val):
+    """Put ``val`` (nan / ±inf) into one place of the inputs; returns (terms, params)."""
+    if name == "q_via_mujoco":
+        q = np.asarray(t.q).copy()
+        q[4] = val
+        with np.errstate(invalid="ignore"):  # NaN propagates through MuJoCo, as it should
+            return terms_at(q, np.asarray(t.qd)), p
+    if name == "qd_via_mujoco":
+        qd = np.asarray(t.qd).copy()
+        qd[9] = val
+        with np.errstate(invalid="ignore"):
+            return terms_at(np.asarray(t.q), qd), p
+    if name == "q":
+        return t._replace(q=t.q.at[2].set(val)), p
+    if name == "qd":
+        return t._replace(qd=t.qd.at[11].set(val)), p
+    if name == "M":
+        return t._replace(M=t.M.at[3, 5].set(val)), p
+    if name == "h":
+        return t._replace(h=t.h.at[1].set(val)), p
+    if name == "target_pos":
+        tg = p.targets[0][1]._replace(pos=p.targets[0][1].pos.at[0].set(val))
+        return t, p._replace(targets=((p.targets[0][0], tg), *p.targets[1:]))
+    if name == "joint_target":
+        tg = p.targets[1][0]._replace(qd=p.targets[1][0].qd.at[6].set(val))
+        return t, p._replace(targets=(p.targets[0], (tg,)))
+    if name == "gain_kp":
+        g = p.gains[0][0]._replace(kp=jnp.asarray(val, p.gains[0][0].kp.dtype))
+        return t, p._replace(gains=((g, p.gains[0][1]), *p.gains[1:]))
+    if name == "gain_kvj":
+        g = p.gains[1][0]._replace(kv=jnp.asarray(val, p.gains[1][0].kv.dtype))
+        return t, p._replace(gains=(p.gains[0], (g,)))
+    if name == "tau_max":
+        return t, p._replace(bounds=p.bounds._replace(tau_max=p.bounds.tau_max.at[7].set(val)))
+    if name == "tau_min":
+        return t, p._replace(bounds=p.bounds._replace(tau_min=p.bounds.tau_min.at[0].set(val)))
+    if name == "qdd_max":
+        return t, p._replace(bounds=p.bounds._replace(qdd_max=p.bounds.qdd_max.at[5].set(val)))
+    if name == "reg_weight":
+        b = p.bounds._replace(reg_weight=p.bounds.reg_weight.at[3].set(val))
+        return t, p._replace(bounds=b)
+    raise AssertionError(name)
+
+
+POISON = ["q_via_mujoco", "qd_via_mujoco", "q", "qd", "M", "h", "target_pos", "joint_target",
+          "gain_kp", "gain_kvj", "tau_max", "tau_min", "qdd_max", "reg_weight"]
+
+
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("formulation", FORMULATIONS)
+def test_non_finite_input_fallback_and_no_poisoned_warm_start(formulation):
+    """NaN, +inf or −inf anywhere in the inputs: finite τ within the finite parts of the limits,
+    the NON_FINITE_INPUT bit set, and the returned warm start equals the one passed in
+    (exactly), so the next clean step equals a clean step from that warm start (exactly: same
+    compiled function, same inputs) and reports OK."""
+    ctrl, t, p = _clean(formulation)
+    f = step(formulation)
+    _, _, warm = f(t, p, ctrl.init_state())  # a non-zero warm start
+    tau_ref, info_ref, state_ref = f(t, p, warm)
+    assert status_of(info_ref) == cascade.OK
+    failures = []
+    for name in POISON:
+        for val in (np.nan, np.inf, -np.inf):
+            bt, bp = _poison(name, t, p, val)
+            tau, info, state = f(bt, bp, warm)
+            assert_safe_torque(tau, bp.bounds)
+            if not status_of(info) & cascade.NON_FINITE_INPUT:
+                failures.append((name, val, "bit"))
+            assert_finite_tree(state)
+            for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(warm), strict=True):
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+            tau2, info2, state2 = f(t, p, state)
+            np.testing.assert_array_equal(np.asarray(tau2), np.asarray(tau_ref))
+            assert status_of(info2) == cascade.OK
+    assert not failures, failures
+
+
+@pytest.mark.timeout(120)
+def test_non_finite_state_fed_back_is_sanitized():
+    """A NaN warm start (e.g. from a user's buggy bookkeeping) still gives a finite bounded
+    torque and a finite returned state."""
+    ctrl, t, p = _clean("rhqp")
+    bad = jax.tree.map(lambda a: jnp.full_like(a, jnp.nan), ctrl.init_state())
+    tau, info, state = step("rhqp")(t, p, bad)
+    assert_safe_torque(tau, p.bounds)
+    status_of(info)
+    assert_finite_tree(state)
+
+
+# ---------------------------------------------------------------------------------------------
+# 3. Contradictory bounds
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("formulation", FORMULATIONS)
+def test_contradictory_torque_bounds(formulation):
+    """τ̲_j > τ̄_j for one joint (traced, inside jit): finite τ, every other joint in its box,
+    joint j between the two numbers, a non-OK status, no NaN in the diagnostics."""
+    ctrl, t, p = _clean(formulation)
+    j = 4
+    b = p.bounds._replace(tau_min=p.bounds.tau_min.at[j].set(30.0),
+                          tau_max=p.bounds.tau_max.at[j].set(-30.0))
+    tau, info, state = step(formulation)(t, p._replace(bounds=b), ctrl.init_state())
+    assert_safe_torque(tau, b)
+    assert status_of(info) != cascade.OK
+    assert_finite_tree(state)
+    assert_finite_tree((info.qdd, info.clip))
+    for li in info.levels:
+        assert_finite_tree(li)
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("formulation", ["rhqp", "hqp"])
+def test_contradictory_acceleration_bounds(formulation):
+    """q̲̈_j > q̈̄_j for one joint: the QPs are infeasible; τ must still be finite and inside the
+    torque box, the status must not be OK and the diagnostics must be finite."""
+    ctrl, t, p = _clean(formulation)
+    j = 6
+    b = p.bounds._replace(qdd_min=p.bounds.qdd_min.at[j].set(5.0),
+                          qdd_max=p.bounds.qdd_max.at[j].set(-5.0))
+    tau, info, state = step(formulation)(t, p._replace(bounds=b), ctrl.init_state())
+    assert_safe_torque(tau, b)
+    assert status_of(info) != cascade.OK
+    assert_finite_tree(state)
+    assert_finite_tree((info.qdd, info.clip))
+
+
+# ---------------------------------------------------------------------------------------------
+# 4. Singular configurations
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("formulation", FORMULATIONS)
+@pytest.mark.parametrize(
+    "case",
+    ["hold", "pull_beyond_reach", "near_singular_moving"],
+)
+def test_singular_stretched_arms(formulation, case):
+    """q = 0 is both arms hanging straight down (elbow 0: the elbow singularity; the 6-D pose
+    task loses rank). Holding the pose, pulling the hands 0.5 m further down (unreachable) and
+    moving through elbow = 1e-7 at speed: finite τ in the box, finite diagnostics.
+
+    For ``hold`` at rest the level-1 task is exactly feasible (q̈ = 0) and τ must be the
+    gravity torque h to 1e-6 · max(1, |h|) (for osf the pseudo-inverse gives the same)."""
+    ctrl = CTRLS[formulation]
+    q, qd = np.zeros(NV), np.zeros(NV)
+    offset = np.zeros((ROBOT.nf, 3))
+    if case == "pull_beyond_reach":
+        offset[:, 2] = -0.5
+    elif case == "near_singular_moving":
+        q[list(ROBOT.dofs(["left_elbow", "right_elbow"]))] = 1e-7
+        qd = np.linspace(-3.0, 3.0, NV)
+    t = terms_at(q, qd)
+    p = make_params(ctrl, t, offset)
+    tau, info, state = step(formulation)(t, p, ctrl.init_state())
+    assert_safe_torque(tau, p.bounds)
+    s = status_of(info)
+    assert not s & cascade.NON_FINITE_INPUT
+    assert_finite_tree(state)
+    assert_finite_tree((info.qdd, info.clip))
+    for li in info.levels:
+        assert_finite_tree(li)
+    if case == "hold":
+        h = np.asarray(t.h)
+        np.testing.assert_allclose(np.asarray(tau), h, atol=1e-6 * max(1.0, np.abs(h).max()))
+        if info.levels:
+            assert float(jnp.linalg.norm(info.levels[0].slack)) <= 1e-8
+
+
+# ---------------------------------------------------------------------------------------------
+# 5. Construction-time errors (those not already in test_dynamics / test_cascade / test_tasks)
+
+_ACT = '<motor joint="j" ctrlrange="-1 1"/>'
+
+
+def _xml(tmp_path, joint='<joint name="j" type="hinge"/>', actuators=_ACT):
+    path = tmp_path / "m.xml"
+    path.write_text(
+        f'<mujoco><worldbody><body>{joint}<geom size="0.1"/><site name="s"/></body>'
+        f"</worldbody><actuator>{actuators}</actuator></mujoco>"
+    )
+    return path
+
+
+@pytest.mark.timeout(60)
+def test_robot_load_errors(tmp_path):
+    with pytest.raises(ValueError, match="frames must name at least one site"):
+        robot.load(frames=())
+    with pytest.raises(ValueError, match="site 'left_hand' not found"):
+        robot.load(frames="left_hand")  # a single name given as str
+    with pytest.raises(ValueError, match="duplicates"):
+        robot.load(frames=("left_ee", "left_ee"))
+    with pytest.raises(ValueError, match=r"tau_max must have shape \(15,\), got \(15, 1\)"):
+        robot.load(tau_max=np.ones((15, 1)))
+    with pytest.raises(ValueError, match=r"tau_min must have shape \(15,\), got \(16,\)"):
+        robot.load(tau_min=-np.ones(16))
+    lo, hi = -np.ones(15), np.ones(15)
+    lo[4] = 2.0
+    with pytest.raises(ValueError, match=r"lower > upper at dofs \['left_elbow'\]"):
+        robot.load(tau_min=lo, tau_max=hi)
+    with pytest.raises(ValueError, match=r"nq=7 != nv=6"):
+        robot.load(_xml(tmp_path, joint='<freejoint name="j"/>', actuators=""), frames="s")
+    with pytest.raises(ValueError, match="must be a torque 'motor'"):
+        robot.load(_xml(tmp_path, actuators='<position joint="j" kp="10"/>'), frames="s")
+    with pytest.raises(ValueError, match="more than one actuator on a dof"):
+        robot.load(_xml(tmp_path, actuators=_ACT * 2), frames="s")
+    with pytest.raises(ValueError, match="gear must be non-zero"):
+        robot.load(_xml(tmp_path, actuators='<motor joint="j" gear="0"/>'), frames="s")
+    with pytest.raises(ValueError, match="'nope' is not a task frame"):
+        ROBOT.frame("nope")
+
+
+@pytest.mark.timeout(60)
+def test_controller_construction_errors():
+    lv1 = CTRLS["rhqp"].levels[0]
+    with pytest.raises(ValueError, match="non-empty task tuples"):
+        controller.Controller(ROBOT, (lv1, ()))
+    with pytest.raises(ValueError, match="level 2: frame index 2 out of range"):
+        controller.Controller(ROBOT, (lv1, (tasks.FrameTask(frame=2),)))
+    with pytest.raises(ValueError, match=r"level 2: dofs \(3, 99\) out of range"):
+        controller.Controller(ROBOT, (lv1, (tasks.JointTask(dofs=(3, 99)),)))
+    with pytest.raises(TypeError, match="level 1: not a FrameTask or JointTask"):
+        controller.Controller(ROBOT, (("left_ee",),))
+    with pytest.raises(TypeError, match="config must be a CascadeConfig, got dict"):
+        controller.Controller(ROBOT, (lv1,), {"formulation": "rhqp"})
+    with pytest.raises(ValueError, match="slack_bounds must have one entry per level"):
+        controller.Controller(ROBOT, (lv1,), cascade.CascadeConfig(slack_bounds=(True, False)))
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("name", ["rank_tol", "freeze_tol", "active_tol", "clip_tol",
+                                  "fallback_damping"])
+@pytest.mark.parametrize("value", [-1e-9, float("nan")])
+def test_cascade_config_rejects_negative_or_nan_tolerances(name, value):
+    with pytest.raises(ValueError, match=f"{name} must be >= 0"):
+        cascade.CascadeConfig(**{name: value})
+
+
+@pytest.mark.timeout(60)
+def test_cascade_config_and_solve_errors():
+    with pytest.raises(ValueError, match="rhqp_coordinates must be"):
+        cascade.CascadeConfig(rhqp_coordinates="lu")
+    with pytest.raises(TypeError, match="qp must be IPMSettings or ADMMSettings"):
+        cascade.CascadeConfig(qp="ipm")
+    with pytest.raises(TypeError, match="reg_qp must be IPMSettings or ADMMSettings"):
+        cascade.CascadeConfig(reg_qp=ipm)
+    ctrl, t, p = _clean("rhqp")
+    with pytest.raises(ValueError, match="at least one task level"):
+        cascade.solve(ctrl.config, t, [], p.bounds)
+
+
+@pytest.mark.timeout(60)
+def test_task_spec_errors():
+    with pytest.raises(ValueError, match=r"rows must be a subset of 0\.\.5, got \(7,\)"):
+        tasks.FrameTask(0, rows=(7,))
+    with pytest.raises(ValueError, match="rows must be a sequence of ints"):
+        tasks.FrameTask(0, rows=3)
+    with pytest.raises(ValueError, match="rows must be non-empty"):
+        tasks.stack([])
+    _, t, _ = _clean("rhqp")
+    jt = tasks.JointTask(dofs=(15,))
+    z = jnp.zeros(1)
+    with pytest.raises(ValueError, match=r"dofs \(15,\) out of range for nv = 15"):
+        tasks.joint_rows(jt, t, tasks.JointTarget(q=z, qd=z, qdd=z),
+                         tasks.Gains(kp=jnp.asarray(1.0), kv=jnp.asarray(1.0)))
