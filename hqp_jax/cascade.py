@@ -203,7 +203,6 @@ class _Layout(NamedTuple):
     reg_P: jax.Array  # (n_x, n_x) regularization objective ½xᵀPx + qᵀx
     reg_q: jax.Array
     tau: object  # x -> applied torque (nv,)
-    qdd: object  # x -> q̈ (nv,)
 
 
 def _layout(config: CascadeConfig, terms: Terms, bounds: Bounds, Minv: jax.Array) -> _Layout:
@@ -247,7 +246,6 @@ def _layout(config: CascadeConfig, terms: Terms, bounds: Bounds, Minv: jax.Array
             reg_P=0.5 * (reg_P + reg_P.T),
             reg_q=reg_q,
             tau=lambda x: T @ x + h,
-            qdd=lambda x: MinvT @ x,
         )
     # hqp: x = (q̈, τ); dynamics M q̈ − τ = −h as equality rows (eq. 4)
     zero = jnp.zeros((n, n), M.dtype)
@@ -274,7 +272,6 @@ def _layout(config: CascadeConfig, terms: Terms, bounds: Bounds, Minv: jax.Array
         reg_P=reg_P,
         reg_q=jnp.zeros(2 * n, M.dtype),
         tau=lambda x: x[n:],
-        qdd=lambda x: x[:n],
     )
 
 
@@ -411,9 +408,8 @@ def solve(
     safe_terms = safe_terms._replace(M=M)
     if config.formulation == "osf":
         tau_c, info_levels, new_state = _osf(safe_terms, safe_levels), (), state
-        qdd_fn = None
     else:
-        tau_c, info_levels, new_state, qdd_fn = _hierarchy(
+        tau_c, info_levels, new_state = _hierarchy(
             config, safe_terms, safe_levels, safe_bounds, state
         )
     fallback = fallback_torque(config, terms, bounds)
@@ -435,7 +431,6 @@ def solve(
         li._replace(slack=r.b - r.A @ qdd) if k < len(levels) else li
         for k, (li, r) in enumerate(zip(info_levels, (*safe_levels, None), strict=False))
     )
-    del qdd_fn
     # Bad input must not poison the warm start of the next step.
     new_state = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new_state, _sanitize(state))
     info = CascadeInfo(levels=info_levels, qdd=qdd, clip=clip, status=status.astype(jnp.int32))
@@ -483,7 +478,7 @@ def _hierarchy(config, terms, levels, bounds, state):
     infos.append(_info(sol, frozen, n_free))
     xs.append(x)
     ys.append(sol.y)
-    return lay.tau(x), tuple(infos), CascadeState(x=tuple(xs), y=tuple(ys)), lay.qdd
+    return lay.tau(x), tuple(infos), CascadeState(x=tuple(xs), y=tuple(ys))
 
 
 def _frozen(config, y, Cx, lo, hi, eq):
