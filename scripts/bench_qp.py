@@ -211,7 +211,9 @@ def cascade_problems(n_states: int, seed: int, formulations) -> list[dict]:
     qpmod.solve = recorder
     try:
         for form in formulations:
-            ctrl = controller.paper_controller(rob, form)
+            # The cascade's default level solver is the interior point (hqp_jax.ipm); this
+            # benchmark is about the ADMM, so the levels are recorded from an ADMM cascade.
+            ctrl = controller.paper_controller(rob, form, qp=qpmod.ADMMSettings())
             names = [f"level{k + 1}" for k in range(len(ctrl.levels))] + ["reg"]
             lo, hi = m.jnt_range[:, 0], m.jnt_range[:, 1]
             for _ in range(n_states):
