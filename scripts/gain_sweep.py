@@ -34,12 +34,13 @@ import csv
 import io
 import json
 import math
-import os
 import pathlib
 import sys
 import time
 
 import numpy as np
+
+from hqp_jax import checkpoint
 
 QUICK = dict(n=8, steps=40, chunk=4, reps=1)
 FULL = dict(n=4096, steps=4000, chunk=1024, reps=2)
@@ -107,15 +108,6 @@ def progress(done: int, total: int, t0: float, skipped: int = 0) -> None:
     if done == total:
         sys.stderr.write("\n")
     sys.stderr.flush()
-
-
-def write_atomic(path: pathlib.Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "w", newline="") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def columns(frames) -> list[str]:
@@ -229,7 +221,7 @@ def main(argv=None) -> int:
                   "use another --out", file=sys.stderr)
             return 2
     else:
-        write_atomic(cfg_path, json.dumps(cfg, indent=1))
+        checkpoint.write_text(cfg_path, json.dumps(cfg, indent=1))
 
     import jax
 
@@ -281,7 +273,7 @@ def main(argv=None) -> int:
             res = sim.batched_rollout(ctrl, mx, inputs, a.steps, ref=ref)
             m = jax.tree.map(np.asarray, res.metrics)
             rows = chunk_rows(c * a.chunk, g, m, a.reps, nf)[:real]
-            write_atomic(path[c], rows_csv(cols, rows))
+            checkpoint.write_text(path[c], rows_csv(cols, rows))
             done[c] = True
             n_run += 1
             progress(sum(done), n_chunks, t0, skipped)
@@ -296,7 +288,7 @@ def main(argv=None) -> int:
             rows += list(csv.reader(f))[1:]
     merged = rows_csv(cols, [])
     merged += "".join(",".join(r) + "\n" for r in rows)
-    write_atomic(out / "results.csv", merged)
+    checkpoint.write_text(out / "results.csv", merged)
     table = read_table(out / "results.csv")
     figs = heatmaps(out, table)
     score = table["score"]
