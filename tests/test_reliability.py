@@ -10,21 +10,22 @@ strict-priority property, a second run of the same step with other level-2 gains
 One jitted single-instance step per formulation is compiled once per module and reused (on
 this 2-core XLA:CPU a vmapped cascade can deadlock; see tests/test_cascade.py). Hypothesis
 runs ``HQP_FUZZ_EXAMPLES`` examples per property (default 30, derandomized for CI; set e.g.
-``HQP_FUZZ_EXAMPLES=2000`` for a long fuzzing run).
+``HQP_FUZZ_EXAMPLES=2000`` for a long fuzzing run). The input ranges, the terms / params
+builders and the torque-box oracle are shared with the long profile ``scripts/fuzz.py``
+(≥ 1e5 cases, more kinds and iteration budgets) through :mod:`hqp_jax.fuzz`.
 """
 
 import os
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from hqp_jax import cascade, controller, dynamics, ipm, robot, tasks
+from hqp_jax import cascade, controller, fuzz, ipm, robot, tasks
 
 ROBOT = robot.load()
 NV = ROBOT.nv
@@ -37,7 +38,7 @@ FUZZ = settings(
     derandomize=True,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
 )
-BOUND_TOL = 1e-9  # [N m | N]: the torque box must hold to round-off
+BOUND_TOL = fuzz.BOUND_TOL  # [N m | N]: the torque box must hold to round-off (1e-9)
 JNT_LO, JNT_HI = ROBOT.model.jnt_range[:, 0], ROBOT.model.jnt_range[:, 1]
 _STEPS: dict = {}
 PRIORITY_CHECKED: dict = {}  # formulation -> examples where the priority property was checked
@@ -53,29 +54,14 @@ def step(formulation):
 
 def terms_at(q, qd):
     """Dynamics terms through C MuJoCo at (q, qd), copied out of MuJoCo's buffers."""
-    d = mujoco.MjData(ROBOT.model)
-    d.qpos[:] = q
-    d.qvel[:] = qd
-    return jax.tree.map(lambda a: jnp.asarray(np.copy(a)), dynamics.mujoco_terms(ROBOT, d))
+    return jax.tree.map(jnp.asarray, fuzz.terms_at(ROBOT, q, qd))
 
 
 def make_params(ctrl, t, offset=None, kp=100.0, kv=5.0, kvj=10.0, scale=None, qdd=200.0):
     """Hold-pose params with frame targets shifted by ``offset`` (nf, 3) [m], the given gains,
     torque limits ``scale ·`` the robot's (per joint) and ``±qdd`` acceleration limits."""
-    p = ctrl.default_params(t, kp=kp, kv=kv, kvj=kvj)
-    if offset is not None:
-        lv1 = tuple(tg._replace(pos=tg.pos + jnp.asarray(offset[i]))
-                    for i, tg in enumerate(p.targets[0]))
-        p = p._replace(targets=(lv1, *p.targets[1:]))
-    scale = np.ones(NV) if scale is None else np.asarray(scale, float)
-    qdd = np.broadcast_to(np.asarray(qdd, float), (NV,))
-    b = p.bounds._replace(
-        tau_min=jnp.asarray(ROBOT.tau_min * scale),
-        tau_max=jnp.asarray(ROBOT.tau_max * scale),
-        qdd_min=jnp.asarray(-qdd),
-        qdd_max=jnp.asarray(qdd.copy()),
-    )
-    return p._replace(bounds=b)
+    t = jax.tree.map(np.asarray, t)
+    return jax.tree.map(jnp.asarray, fuzz.make_params(ctrl, t, offset, kp, kv, kvj, scale, qdd))
 
 
 def assert_safe_torque(tau, bounds):
@@ -83,12 +69,9 @@ def assert_safe_torque(tau, bounds):
     finite → τ_i between them (for a contradictory pair τ̲_i > τ̄_i, between the two numbers);
     one finite → that side only; none → no constraint."""
     tau = np.asarray(tau)
-    lo, hi = np.asarray(bounds.tau_min), np.asarray(bounds.tau_max)
     assert tau.shape == (NV,)
     assert np.all(np.isfinite(tau)), tau
-    both = np.isfinite(lo) & np.isfinite(hi)
-    a = np.where(both, np.minimum(lo, hi), np.where(np.isfinite(lo), lo, -np.inf))
-    b = np.where(both, np.maximum(lo, hi), np.where(np.isfinite(hi), hi, np.inf))
+    a, b = fuzz.torque_box(bounds.tau_min, bounds.tau_max)
     assert np.all(tau >= a - BOUND_TOL), (tau - a).min()
     assert np.all(tau <= b + BOUND_TOL), (tau - b).max()
 
@@ -118,21 +101,24 @@ def _vec(lo, hi):
 def hostile_inputs(draw, mild=False):
     """Joint states in and up to 2 rad / 0.3 m outside the joint ranges, velocities up to
     ±20 rad/s, target offsets up to 1 m, gains 0..1e4, torque-limit scales 0.01..1 per joint
-    (0.01 cannot hold the arms against gravity), acceleration limits 0.1..1e3.
+    (0.01 cannot hold the arms against gravity), acceleration limits 0.1..1e3
+    (``fuzz.DECLARED``).
 
     ``mild``: inside the joint ranges, |q̇| ≤ 1, offsets ≤ 3 cm, gains ≤ 300, scales 0.5..1,
-    acceleration limits 50..1e3 — where level 1 is often feasible (for the priority test)."""
-    u = draw(_vec(0.1, 0.9) if mild else _vec(-0.4, 1.4))  # <0 or >1 is outside the range
+    acceleration limits 50..1e3 — where level 1 is often feasible (for the priority test;
+    ``fuzz.MILD``)."""
+    r = fuzz.MILD if mild else fuzz.DECLARED
+    u = draw(_vec(*r["u"]))  # <0 or >1 is outside the range
     q = JNT_LO + u * (JNT_HI - JNT_LO)
-    out = np.r_[0.3, np.full(NV - 1, 2.0)]  # [m] for the lift, [rad] for the arm joints
+    out = fuzz.joint_out(ROBOT)  # 0.3 m for the lift, 2 rad for the arm joints
     q = np.clip(q, JNT_LO - out, JNT_HI + out)
-    qd = draw(_vec(-1.0, 1.0) if mild else _vec(-20.0, 20.0))
-    r = 0.03 if mild else 1.0
-    offset = draw(hnp.arrays(np.float64, (ROBOT.nf, 3), elements=st.floats(-r, r)))
-    gain = st.floats(0.0, 300.0 if mild else 1e4)
+    qd = draw(_vec(-r["qd"], r["qd"]))
+    offset = draw(hnp.arrays(np.float64, (ROBOT.nf, 3),
+                             elements=st.floats(-r["offset"], r["offset"])))
+    gain = st.floats(*r["gain"])
     kp, kv, kvj = draw(gain), draw(gain), draw(gain)
-    scale = draw(_vec(0.5, 1.0) if mild else _vec(0.01, 1.0))
-    qdd = draw(st.floats(50.0, 1e3) if mild else st.floats(0.1, 1e3))
+    scale = draw(_vec(*r["scale"]))
+    qdd = draw(st.floats(*r["qdd"]))
     return q, qd, offset, kp, kv, kvj, scale, qdd
 
 
