@@ -42,6 +42,7 @@ changes — q̈ as variables and the dynamics as equality rows (hqp) versus neit
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -281,15 +282,49 @@ def _null_basis(R: jax.Array, n_x: int, rank_tol: float) -> tuple[jax.Array, jax
     Rows are normalized (zero rows stay zero), the Gram matrix ``R̂ᵀR̂`` is diagonalized, and
     eigenvectors with eigenvalue ≤ ``rank_tol · max(1, λ_max)`` are kept; the others' columns
     are zeroed. Returns (Z, dimension of the null space).
+
+    Differentiable (see :func:`_null_basis_normalized`): the basis moves with the subspace.
     """
     if R.shape[0] == 0:
         return jnp.eye(n_x, dtype=R.dtype), jnp.asarray(n_x, jnp.int32)
-    norms = jnp.linalg.norm(R, axis=1, keepdims=True)
-    safe = jnp.where(norms > 0, norms, 1.0)
-    Rn = jnp.where(norms > 0, R / safe, 0.0)
+    # ‖row‖ with a safe derivative at zero rows (the unmasked sqrt has an infinite one there).
+    sq = jnp.sum(R * R, axis=1, keepdims=True)
+    nonzero = sq > 0
+    norms = jnp.sqrt(jnp.where(nonzero, sq, 1.0))
+    Rn = jnp.where(nonzero, R / norms, 0.0)
+    Z, free = _null_basis_normalized(Rn, rank_tol)
+    return Z, jnp.sum(free).astype(jnp.int32)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _null_basis_normalized(Rn: jax.Array, rank_tol: float) -> tuple[jax.Array, jax.Array]:
+    """``(Z, free)``: null-space basis of the normalized rows Rn (r, n_x) from ``eigh`` of the
+    Gram matrix ``G = RnᵀRn``, masked columns zero; ``free`` (n_x,) the 0/1 column mask.
+
+    ``eigh``'s own derivative divides by eigenvalue gaps, and the null-space eigenvalues are
+    all (numerically) zero, so it is NaN/inf here. A basis of a subspace is defined only up to
+    a rotation within it, and everything downstream (the reduced QPs' solution x = x₀ + Z z)
+    is invariant to that rotation, so any derivative consistent with the moving subspace is
+    right. This rule takes ``dZ = −G⁺ Rnᵀ dRn Z``: it keeps ``Zᵀ dZ = 0`` (orthonormality to
+    first order) and ``d(Rn Z) = 0`` where Rn has full row rank — the derivative of the
+    null-space projector ``Π = I − Rn⁺Rn`` applied to Z, ``dZ = dΠ Z``, at constant rank.
+    """
     lam, V = jnp.linalg.eigh(Rn.T @ Rn)
     free = lam <= rank_tol * jnp.maximum(1.0, lam[-1])
-    return V * free[None, :].astype(R.dtype), jnp.sum(free).astype(jnp.int32)
+    return V * free[None, :].astype(Rn.dtype), free.astype(Rn.dtype)
+
+
+@_null_basis_normalized.defjvp
+def _null_basis_normalized_jvp(rank_tol, primals, tangents):
+    (Rn,), (dRn,) = primals, tangents
+    lam, V = jnp.linalg.eigh(Rn.T @ Rn)
+    free = lam <= rank_tol * jnp.maximum(1.0, lam[-1])
+    Z = V * free[None, :].astype(Rn.dtype)
+    inv = jnp.where(free, 0.0, 1.0 / jnp.where(free, 1.0, lam))  # G⁺ on the row space
+    Ginv = (V * inv[None, :]) @ V.T
+    dZ = -Ginv @ (Rn.T @ (dRn @ Z))
+    mask = free.astype(Rn.dtype)
+    return (Z, mask), (dZ, jnp.zeros_like(mask))
 
 
 def _reduced_solve(P, q, C, lo, hi, x0, Z, warm_x, warm_y, settings, eq_rows=(), fast=False):
@@ -308,32 +343,54 @@ def _reduced_solve(P, q, C, lo, hi, x0, Z, warm_x, warm_y, settings, eq_rows=(),
         zw = jnp.zeros_like(qz)
         warm = qpsolve.QPState(x=zw, z=jnp.clip(Az @ zw, lz, uz), y=jnp.zeros_like(lz))
 
-        def full():
-            return ipm.solve(problem, settings, warm, eq_rows=eq_rows)
-
         if not fast:
-            sol = full()
+            sol = ipm.solve(problem, settings, warm, eq_rows=eq_rows)
         else:
-            # Fast path: the previous control step's active set (rows with a clearly non-zero
-            # multiplier), solved exactly and certified by the KKT conditions; the interior
-            # point runs only when the certificate fails (lax.cond: on a single instance only
-            # the taken branch runs; under vmap both do and the result is selected).
-            thr = 1e-9 * (1.0 + jnp.max(jnp.abs(warm_y)))
-            zc, yc, ok = qpsolve.active_set_solve(problem, warm_y < -thr, warm_y > thr)
-
-            def fast_sol():
-                zcl = jnp.clip(Az @ zc, lz, uz)
-                prim, dual, _, _ = qpsolve._residuals(problem, zc, zcl, yc)
-                return qpsolve.QPSolution(zc, zcl, yc, prim, dual,
-                                          jnp.asarray(qpsolve.SOLVED, jnp.int32),
-                                          jnp.asarray(True))
-
-            sol = jax.lax.cond(ok, fast_sol, full)
+            sol = _warm_level_solve(settings, eq_rows, problem, warm, warm_y)
     else:
         zw = Z.T @ (warm_x - x0)
         warm = qpsolve.QPState(x=zw, z=jnp.clip(Az @ zw, lz, uz), y=warm_y)
         sol = qpsolve.solve(problem, settings, warm)
     return x0 + Z @ sol.x, sol
+
+
+def _warm_level_core(settings, eq_rows, problem, warm, warm_y):
+    """Fast path of a level: the previous control step's active set (rows with a clearly
+    non-zero multiplier), solved exactly and certified by the KKT conditions; the interior
+    point runs only when the certificate fails (``lax.cond``: on a single instance only the
+    taken branch runs; under vmap both do and the result is selected)."""
+    thr = 1e-9 * (1.0 + jnp.max(jnp.abs(warm_y)))
+    zc, yc, ok = qpsolve.active_set_solve(problem, warm_y < -thr, warm_y > thr)
+
+    def fast_sol():
+        zcl = jnp.clip(problem.A @ zc, problem.l, problem.u)
+        prim, dual, _, _ = qpsolve._residuals(problem, zc, zcl, yc)
+        return qpsolve.QPSolution(zc, zcl, yc, prim, dual,
+                                  jnp.asarray(qpsolve.SOLVED, jnp.int32), jnp.asarray(True))
+
+    return jax.lax.cond(ok, fast_sol, lambda: ipm.solve(problem, settings, warm, eq_rows=eq_rows))
+
+
+# Reverse mode through the lax.cond above would pay for the interior point's derivative even
+# when the fast branch was taken (measured: 12–75 ms instead of ~1 ms per cascade step), so
+# the level solve carries its own VJP: the implicit KKT derivative at the solution it found
+# (the derivative of the certified active-set solve, and the implicit one of the interior
+# point's), one small linear solve per QP.
+_warm_level_solve = jax.custom_vjp(_warm_level_core, nondiff_argnums=(0, 1))
+
+
+def _warm_level_fwd(settings, eq_rows, problem, warm, warm_y):
+    sol = _warm_level_core(settings, eq_rows, problem, warm, warm_y)
+    return sol, (problem, sol, warm, warm_y)
+
+
+def _warm_level_bwd(settings, eq_rows, res, g):
+    problem, sol, warm, warm_y = res
+    grads, _ = qpsolve._solve_implicit_bwd(settings, (problem, sol, None), g)
+    return grads, jax.tree.map(jnp.zeros_like, warm), jnp.zeros_like(warm_y)
+
+
+_warm_level_solve.defvjp(_warm_level_fwd, _warm_level_bwd)
 
 
 def _finite(tree) -> jax.Array:

@@ -110,8 +110,8 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
     mu_ = u_fin & ~eq  # inequality rows with an upper bound
     ml_ = l_fin & ~eq
     # Row normalization and cost scaling (the solution is invariant).
-    rn = jnp.linalg.norm(A, axis=1)
-    r = jnp.where(rn > 0, 1.0 / jnp.where(rn > 0, rn, 1.0), 1.0)
+    rn2 = jnp.sum(A * A, axis=1)  # (zero rows: no sqrt at 0, whose derivative is infinite)
+    r = jnp.where(rn2 > 0, 1.0 / jnp.sqrt(jnp.where(rn2 > 0, rn2, 1.0)), 1.0)
     An = r[:, None] * A
     lf = jnp.where(l_fin, l, 0.0) * r
     uf = jnp.where(u_fin, u, 0.0) * r
@@ -168,7 +168,13 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
         return jnp.minimum(1.0, jnp.min(ratio, initial=jnp.inf))
 
     def body(_, st):
-        x, s_u, s_l, z_u, z_l, nu, done = st
+        x_, s_u_, s_l_, z_u_, z_l_, nu_, done = st
+        # Once frozen, the step below is computed on a benign stand-in (s = z = 1) and
+        # discarded: on the converged state itself (s or z at the 1e-60 floor) its derivative
+        # overflows, and reverse mode multiplies that by the zero cotangent of the discarded
+        # branch — NaN (the double-where rule). Forward values are unchanged.
+        x, nu = x_, nu_
+        s_u, s_l, z_u, z_l = (jnp.where(done, 1.0, v) for v in (s_u_, s_l_, z_u_, z_l_))
         rd, rpu, rpl, re = residuals(x, s_u, s_l, z_u, z_l, nu)
         gap = (jnp.sum(fu * s_u * z_u) + jnp.sum(fl * s_l * z_l)) / n_ineq
         w = fu * z_u / s_u + fl * z_l / s_l
@@ -214,8 +220,8 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
                jnp.maximum(new[3], _FLOOR), jnp.maximum(new[4], _FLOOR), new[5])
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in new]))
         keep = done | ~finite
-        new = tuple(jnp.where(keep, o, v) for o, v in zip((x, s_u, s_l, z_u, z_l, nu), new,
-                                                           strict=True))
+        new = tuple(jnp.where(keep, o, v) for o, v in zip((x_, s_u_, s_l_, z_u_, z_l_, nu_),
+                                                           new, strict=True))
         rd2, rpu2, rpl2, re2 = residuals(*new)
         gap2 = (jnp.sum(fu * new[1] * new[3]) + jnp.sum(fl * new[2] * new[4])) / n_ineq
         scale = 1.0 + qpmod._inf_norm(qn) + qpmod._inf_norm(new[0])

@@ -106,6 +106,49 @@ class Rollout(NamedTuple):
     metrics: Metrics
     qpos: jax.Array
     qvel: jax.Array
+    cost: jax.Array | None = None
+
+
+class Step(NamedTuple):
+    """What a per-step ``cost`` of :func:`rollout` sees at control step k (one env).
+
+    Attributes:
+        t: () time [s].
+        terms: ``dynamics.Terms`` at the step's state (frame poses, velocities, M, h, ...).
+        tau: (nv,) applied torque [N m | N].
+        params: the ``controller.Params`` of the step (targets, gains, bounds).
+        info: the ``cascade.CascadeInfo`` of the solve.
+        pos_des: (nf, 3) desired frame positions [m] (frames without a frame task: where they
+            are).
+        rot_des: (nf, 3, 3) desired frame orientations.
+    """
+
+    t: jax.Array
+    terms: Terms
+    tau: jax.Array
+    params: Params
+    info: cascade.CascadeInfo
+    pos_des: jax.Array
+    rot_des: jax.Array
+
+
+class _SimState(NamedTuple):
+    """The part of ``mjx.Data`` a step reads that changes over time (the scan carry); every
+    other field is recomputed from it by the smooth stages or constant in the template."""
+
+    qpos: jax.Array
+    qvel: jax.Array
+    act: jax.Array
+    qacc_warmstart: jax.Array
+    time: jax.Array
+
+    @staticmethod
+    def of(d: mjx.Data) -> _SimState:
+        return _SimState(d.qpos, d.qvel, d.act, d.qacc_warmstart, d.time)
+
+    def into(self, d: mjx.Data) -> mjx.Data:
+        return d.replace(qpos=self.qpos, qvel=self.qvel, act=self.act,
+                         qacc_warmstart=self.qacc_warmstart, time=self.time)
 
 
 class EnvInputs(NamedTuple):
@@ -120,6 +163,11 @@ class EnvInputs(NamedTuple):
             :func:`env_rollout` / :func:`batched_rollout`, shared by all envs, is used; with
             neither, the frames hold their initial pose).
         body_mass: (nbody,) body masses overriding the model's [kg], or ``None``.
+        gains: a full ``Params.gains`` pytree (per level, per task ``tasks.Gains``, scalars or
+            per-row arrays) overriding ``kp, kv, kvj``, or ``None`` — per-task / per-row gains
+            for tuning (:mod:`hqp_jax.tuning`).
+        bounds: a ``cascade.Bounds`` overriding the robot's limits (torque, acceleration,
+            weights), or ``None``.
     """
 
     qpos0: jax.Array
@@ -129,6 +177,8 @@ class EnvInputs(NamedTuple):
     kvj: jax.Array
     ref: scenarios.Tracking | None = None
     body_mass: jax.Array | None = None
+    gains: tuple | None = None
+    bounds: cascade.Bounds | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -246,6 +296,8 @@ def rollout(
     traces: tuple[str, ...] = (),
     state0: cascade.CascadeState | None = None,
     d0: mjx.Data | None = None,
+    cost: Callable[[Step], jax.Array] | None = None,
+    remat: bool = False,
 ) -> Rollout:
     """Simulate one env for ``steps`` physics steps with the controller in the loop.
 
@@ -263,10 +315,16 @@ def rollout(
         traces: names from :data:`TRACE_NAMES` to record per step.
         state0: initial warm start (default zeros).
         d0: MJX data template (default ``mjx.make_data(mx)``).
+        cost: optional per-step cost ``Step -> ()``; ``Rollout.cost`` is its mean over the
+            steps, ``(1/T) Σ_k cost(step_k)`` — differentiable (see :mod:`hqp_jax.tuning`).
+        remat: wrap each step in ``jax.checkpoint``: reverse mode then stores only the scan
+            carry per step (state + warm start, ~50 + a few hundred numbers) and recomputes
+            the step's internals (dynamics, every QP's iterations) during the backward pass,
+            so gradient memory is ∝ steps and independent of the solvers' iteration counts.
 
     Returns:
-        :class:`Rollout` with ``traces[name]`` of shape (steps, ...), :class:`Metrics`, and the
-        final state.
+        :class:`Rollout` with ``traces[name]`` of shape (steps, ...), :class:`Metrics`, the
+        final state and (with ``cost``) the mean cost.
     """
     unknown = set(traces) - set(TRACE_NAMES)
     if unknown:
@@ -293,10 +351,12 @@ def rollout(
         jnp.zeros((), jnp.int32),  # QP_NOT_SOLVED steps
         jnp.zeros((), jnp.int32),  # NON_FINITE_INPUT steps
         jnp.zeros((), bool),  # non-finite state seen
+        jnp.zeros((), dtype),  # Σ cost
     )
 
     def body(carry, k):
-        d, cstate, acc = carry
+        sim_state, cstate, acc = carry
+        d = sim_state.into(d0)
         t = k.astype(dtype) * dt
         p = params_fn(t)
 
@@ -308,14 +368,16 @@ def rollout(
         d_next, d, tau, (terms, info, cstate) = controlled_step(ctrl, mx, d, policy)
 
         pos_des, rot_des = _desired_frames(ctrl, p, terms)
-        err = jnp.linalg.norm(terms.pos - pos_des, axis=-1)  # (nf,)
+        err = _safe_norm(terms.pos - pos_des)  # (nf,)
         prim = jnp.stack([li.prim_res for li in info.levels]) if info.levels else jnp.zeros(1)
         lo, hi = p.bounds.tau_min, p.bounds.tau_max
         sat = (tau >= SAT_FRACTION * hi) & jnp.isfinite(hi)
         sat |= (tau <= SAT_FRACTION * lo) & jnp.isfinite(lo)
         status = info.status
         finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
-        s_err, m_err, n_sat, m_prim, n_ns, n_nf, bad = acc
+        s_err, m_err, n_sat, m_prim, n_ns, n_nf, bad, s_cost = acc
+        if cost is not None:
+            s_cost = s_cost + cost(Step(t, terms, tau, p, info, pos_des, rot_des))
         acc = (
             s_err + err**2,
             jnp.maximum(m_err, err),
@@ -324,6 +386,7 @@ def rollout(
             n_ns + ((status & not_solved) != 0).astype(jnp.int32),
             n_nf + ((status & nonfinite_in) != 0).astype(jnp.int32),
             bad | ~finite,
+            s_cost,
         )
         # Lazily evaluated recorders: only the requested traces are built.
         k_task = len(ctrl.levels)
@@ -344,13 +407,16 @@ def rollout(
             ) if info.levels else jnp.zeros(k_task, dtype),
         }
         rec = {name: recorders[name]() for name in traces}
-        return (d_next, cstate, acc), rec
+        return (_SimState.of(d_next), cstate, acc), rec
 
-    (d_end, _, acc), rec = jax.lax.scan(body, (d0, state0, acc0), jnp.arange(steps))
-    s_err, m_err, n_sat, m_prim, n_ns, n_nf, bad = acc
+    if remat:
+        body = jax.checkpoint(body)
+    carry0 = (_SimState.of(d0), state0, acc0)
+    (d_end, _, acc), rec = jax.lax.scan(body, carry0, jnp.arange(steps))
+    s_err, m_err, n_sat, m_prim, n_ns, n_nf, bad, s_cost = acc
     bad = bad | ~(jnp.all(jnp.isfinite(d_end.qpos)) & jnp.all(jnp.isfinite(d_end.qvel)))
     metrics = Metrics(
-        rms_err=1e3 * jnp.sqrt(s_err / steps),
+        rms_err=1e3 * _safe_sqrt(s_err / steps),
         max_err=1e3 * m_err,
         sat_frac=n_sat.astype(dtype) / (steps * nv),
         max_prim_res=m_prim,
@@ -358,7 +424,19 @@ def rollout(
         n_nonfinite_input=n_nf,
         nonfinite=bad,
     )
-    return Rollout(traces=rec, metrics=metrics, qpos=d_end.qpos, qvel=d_end.qvel)
+    return Rollout(traces=rec, metrics=metrics, qpos=d_end.qpos, qvel=d_end.qvel,
+                   cost=None if cost is None else s_cost / steps)
+
+
+def _safe_sqrt(x: jax.Array) -> jax.Array:
+    """√x for x ≥ 0 with a finite (zero) derivative at 0."""
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
+def _safe_norm(x: jax.Array) -> jax.Array:
+    """‖x‖ over the last axis with a finite derivative at 0 (where it is 0)."""
+    return _safe_sqrt(jnp.sum(x * x, axis=-1))
 
 
 def tracking_params_fn(
@@ -375,13 +453,16 @@ def env_rollout(
     steps: int,
     traces: tuple[str, ...] = (),
     ref: scenarios.Tracking | None = None,
+    cost: Callable[[Step], jax.Array] | None = None,
+    remat: bool = False,
 ) -> Rollout:
     """One env from its :class:`EnvInputs`: gains, reference and masses traced (vmap me).
 
     The base params are ``ctrl.default_params`` at the initial state (the robot's limits, the
     frames holding their initial pose, joint damping with ``kpj = 0``), then the gains of
     ``inputs`` and, if a reference is given (``inputs.ref`` first, else ``ref``), the frame
-    targets of the paper's tracking task at ``t = k · dt``.
+    targets of the paper's tracking task at ``t = k · dt``. ``cost`` and ``remat``: see
+    :func:`rollout`.
     """
     if inputs.body_mass is not None:
         mx = mx.replace(body_mass=jnp.asarray(inputs.body_mass, mx.body_mass.dtype))
@@ -393,10 +474,15 @@ def env_rollout(
     base = ctrl.default_params(terms0)
     base = with_gains(ctrl, base, *(jnp.asarray(g, dtype) for g in (inputs.kp, inputs.kv,
                                                                     inputs.kvj)))
+    if inputs.gains is not None:
+        base = base._replace(gains=inputs.gains)
+    if inputs.bounds is not None:
+        base = base._replace(bounds=inputs.bounds)
     base = jax.tree.map(lambda x: jnp.asarray(x, dtype), base)
     reference = inputs.ref if inputs.ref is not None else ref
     params = base if reference is None else tracking_params_fn(ctrl, reference, base)
-    return rollout(ctrl, mx, qpos0, qvel0, params, steps, traces=traces, d0=d0)
+    return rollout(ctrl, mx, qpos0, qvel0, params, steps, traces=traces, d0=d0, cost=cost,
+                   remat=remat)
 
 
 # ---------------------------------------------------------------------------------------------
