@@ -64,6 +64,7 @@ NON_FINITE_INPUT = 1  # non-finite terms/targets/gains/bounds: the fallback torq
 QP_NOT_SOLVED = 2  # some level's QP did not reach tolerance (see per-level status)
 CLIPPED = 4  # the safety clip changed τ by more than clip_tol
 INFEASIBLE = 8  # some level's QP reported primal infeasibility (bounds contradictory)
+INVALID_MODEL = 16  # M is not symmetric positive definite (Cholesky failed): fallback torque
 
 
 @dataclasses.dataclass(frozen=True)
@@ -405,13 +406,14 @@ def _sanitize(tree):
 def fallback_torque(config: CascadeConfig, terms: Terms, bounds: Bounds) -> jax.Array:
     """Safe torque for bad input: gravity/bias compensation plus joint damping, clipped.
 
-    ``τ = clip(h − k_d q̇, τ̲, τ̄)`` with non-finite entries of h, q̇ treated as 0 and
-    non-finite limits replaced by 0 (so the result is finite whatever the input).
+    ``τ = clip(h − k_d q̇, min(τ̲, τ̄), τ̄)`` with non-finite entries of h, q̇ treated as 0 and
+    a non-finite limit treated as absent (−inf below, +inf above), so the result is finite
+    whatever the input and respects every finite limit (for τ̲_i > τ̄_i: τ_i = τ̄_i).
     """
     h = jnp.where(jnp.isfinite(terms.h), terms.h, 0.0)
     qd = jnp.where(jnp.isfinite(terms.qd), terms.qd, 0.0)
-    lo = jnp.where(jnp.isfinite(bounds.tau_min), bounds.tau_min, 0.0)
-    hi = jnp.where(jnp.isfinite(bounds.tau_max), bounds.tau_max, 0.0)
+    lo = jnp.where(jnp.isfinite(bounds.tau_min), bounds.tau_min, -jnp.inf)
+    hi = jnp.where(jnp.isfinite(bounds.tau_max), bounds.tau_max, jnp.inf)
     return jnp.clip(h - config.fallback_damping * qd, jnp.minimum(lo, hi), hi)
 
 
@@ -458,9 +460,12 @@ def solve(
         state = init_state(config, nv, [r.A.shape[0] for r in levels])
     finite = _finite((terms, levels, bounds))
     ordered = jnp.all(bounds.tau_min <= bounds.tau_max)
-    ok = finite & ordered
     safe_terms, safe_levels, safe_bounds = _sanitize((terms, levels, bounds))
-    # A sanitized M may be singular: keep the solve well defined, the result is discarded.
+    # Every formulation factors M (M⁻¹, the Cholesky coordinates): a finite M that is not
+    # positive definite (a corrupted model or state) is rejected like non-finite input.
+    pd = jnp.all(jnp.isfinite(jnp.linalg.cholesky(safe_terms.M)))
+    ok = finite & ordered & pd
+    # A rejected M may be singular: keep the solve well defined, the result is discarded.
     M = jnp.where(ok, safe_terms.M, jnp.eye(nv, dtype=terms.M.dtype))
     safe_terms = safe_terms._replace(M=M)
     if config.formulation == "osf":
@@ -481,15 +486,18 @@ def solve(
         status |= jnp.where(li.status == qpsolve.PRIMAL_INFEASIBLE, INFEASIBLE, OK)
     # When the fallback torque is returned, the bits of the discarded solve do not apply:
     # report why the input was rejected instead.
-    rejected = jnp.where(finite, OK, NON_FINITE_INPUT) | jnp.where(ordered, OK, INFEASIBLE)
+    rejected = (jnp.where(finite, OK, NON_FINITE_INPUT) | jnp.where(ordered, OK, INFEASIBLE)
+                | jnp.where(pd | ~finite, OK, INVALID_MODEL))
     status = jnp.where(ok, status, rejected)
     # Slack of every task level at the returned torque: w_k = b_k − A_k q̈.
     info_levels = tuple(
         li._replace(slack=r.b - r.A @ qdd) if k < len(levels) else li
         for k, (li, r) in enumerate(zip(info_levels, (*safe_levels, None), strict=False))
     )
-    # Bad input must not poison the warm start of the next step.
-    new_state = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new_state, _sanitize(state))
+    # Bad input must not poison the warm start of the next step; an infeasible level's
+    # diverging multipliers (→ inf) must not either.
+    new_state = jax.tree.map(lambda a, b: jnp.where(ok, a, b), _sanitize(new_state),
+                             _sanitize(state))
     info = CascadeInfo(levels=info_levels, qdd=qdd, clip=clip, status=status.astype(jnp.int32))
     return tau, info, new_state
 

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hqp_jax import cascade, tasks
+from hqp_jax import qp as qpmod
 from hqp_jax.dynamics import Terms
 from hqp_jax.robot import Robot
 
@@ -102,8 +103,10 @@ class Controller:
     def default_bounds(self, qdd_max: float = DEFAULT_QDD_MAX) -> cascade.Bounds:
         """The robot's torque limits, ``±qdd_max`` acceleration limits, unit weights."""
         nv = self.robot.nv
+        # Unbounded slack: ±1e30, beyond the solvers' "no bound" threshold (qp.INF_BOUND =
+        # 1e20) even after the shift by b_k; ±inf would be rejected as non-finite input.
         slack = tuple(
-            jnp.full(m, jnp.inf) if self.config.slack_bounded(k) else jnp.zeros(0)
+            jnp.full(m, 1e10 * qpmod.INF_BOUND) if self.config.slack_bounded(k) else jnp.zeros(0)
             for k, m in enumerate(self.task_dims)
         )
         return cascade.Bounds(

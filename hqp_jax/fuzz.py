@@ -33,7 +33,7 @@ Invariants per solve (:func:`check_solve`; tolerances below):
 
 * ``torque_finite``; ``torque_in_box``: τ inside the finite parts of [τ̲, τ̄] to
   :data:`BOUND_TOL` (for τ̲_i > τ̄_i: between the two numbers);
-* ``status_bits``: an int of the four documented bits; ``nonfinite_flagged`` /
+* ``status_bits``: an int of the five documented bits; ``nonfinite_flagged`` /
   ``clean_not_flagged``: NON_FINITE_INPUT set iff some term or param is non-finite;
   ``rejected_status``: a rejected input (non-finite, or τ̲ > τ̄) reports exactly why
   (NON_FINITE_INPUT | INFEASIBLE-if-unordered); ``fallback_torque``: then τ is the documented
@@ -109,7 +109,8 @@ ROLLOUT_CONFIGS = ("rhqp", "hqp", "osf")  # the rollout kind runs the default bu
 ROLLOUT_STEPS = 8
 
 BIT_NAMES = ((cascade.NON_FINITE_INPUT, "NON_FINITE_INPUT"), (cascade.QP_NOT_SOLVED,
-             "QP_NOT_SOLVED"), (cascade.CLIPPED, "CLIPPED"), (cascade.INFEASIBLE, "INFEASIBLE"))
+             "QP_NOT_SOLVED"), (cascade.CLIPPED, "CLIPPED"), (cascade.INFEASIBLE, "INFEASIBLE"),
+             (cascade.INVALID_MODEL, "INVALID_MODEL"))
 
 
 def status_name(s: int) -> str:
@@ -117,7 +118,7 @@ def status_name(s: int) -> str:
     if s == cascade.OK:
         return "OK"
     names = [n for b, n in BIT_NAMES if s & b]
-    names += [f"bit{k}" for k in range(4, 32) if s & (1 << k)]
+    names += [f"bit{k}" for k in range(5, 32) if s & (1 << k)]
     return "|".join(names) if s > 0 else f"negative({s})"
 
 
@@ -219,23 +220,40 @@ def all_finite(tree) -> bool:
     return all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree.leaves(tree))
 
 
+def positive_definite(M) -> bool:
+    """Whether the cascade accepts M: the Cholesky factor of its symmetric part exists (what
+    ``jnp.linalg.cholesky`` computes) and is finite; non-finite M counts as accepted here (it
+    is rejected as NON_FINITE_INPUT instead)."""
+    M = np.asarray(M, np.float64)
+    if not np.all(np.isfinite(M)):
+        return True
+    try:
+        return bool(np.all(np.isfinite(np.linalg.cholesky(0.5 * (M + M.T)))))
+    except np.linalg.LinAlgError:
+        return False
+
+
 def expected_rejection(terms, params) -> int | None:
     """The status a rejected input must report (None when the input is accepted)."""
     finite = all_finite((terms, params))
     b = params.bounds
     with np.errstate(invalid="ignore"):
         ordered = bool(np.all(np.asarray(b.tau_min) <= np.asarray(b.tau_max)))
-    if finite and ordered:
+    pd = positive_definite(terms.M)
+    if finite and ordered and pd:
         return None
-    return (0 if finite else cascade.NON_FINITE_INPUT) | (0 if ordered else cascade.INFEASIBLE)
+    return ((0 if finite else cascade.NON_FINITE_INPUT) | (0 if ordered else cascade.INFEASIBLE)
+            | (0 if pd else cascade.INVALID_MODEL))
 
 
 def fallback_np(config: cascade.CascadeConfig, terms, bounds) -> np.ndarray:
-    """The documented fallback torque ``clip(h − k q̇, min(τ̲, τ̄), τ̄)`` (non-finite → 0)."""
+    """The documented fallback torque ``clip(h − k q̇, min(τ̲, τ̄), τ̄)`` (non-finite h, q̇ → 0;
+    a non-finite limit → absent)."""
     z = lambda a: np.where(np.isfinite(a), a, 0.0)
     with np.errstate(invalid="ignore", over="ignore"):
         h, qd = z(np.asarray(terms.h)), z(np.asarray(terms.qd))
-        lo, hi = z(np.asarray(bounds.tau_min)), z(np.asarray(bounds.tau_max))
+        lo = np.where(np.isfinite(bounds.tau_min), bounds.tau_min, -np.inf)
+        hi = np.where(np.isfinite(bounds.tau_max), bounds.tau_max, np.inf)
         return np.clip(h - config.fallback_damping * qd, np.minimum(lo, hi), hi)
 
 
@@ -550,7 +568,7 @@ def check_solve(ctrl, terms, params, state_in, out: StepOut, res: Outcome, kind:
     b = params.bounds
     res.solves += 1
     s = int(np.asarray(out.info.status))
-    if not (np.asarray(out.info.status).shape == () and 0 <= s < 16):
+    if not (np.asarray(out.info.status).shape == () and 0 <= s < 32):
         res.fail("status_bits", s)
     tau = np.asarray(out.tau)
     if tau.shape != (ctrl.robot.nv,) or not np.all(np.isfinite(tau)):
@@ -792,7 +810,7 @@ class Runner:
         res.solves += 1
         s = int(rt.info.status)
         finite = bool(np.all(np.isfinite(x))) and all_finite(params)
-        if not (0 <= s < 16):
+        if not (0 <= s < 32):
             res.fail("status_bits", s)
         if not np.all(np.isfinite(tau)):
             res.fail("torque_finite", np.asarray(tau).tolist())
