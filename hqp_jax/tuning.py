@@ -32,6 +32,7 @@ back into a box after each optimizer step).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -166,14 +167,18 @@ def random_references(
     """A batch of the paper's tracking loops (``scenarios.tracking``), one per row of ``qpos``
     (B, nq), starting at the frames' poses there, with per-env ``amplitude`` (B,) [m] and
     ``angle`` (B,) [rad] (a randomized task set for training and held-out evaluation)."""
+    return _references(ctrl, float(duration), mx, qpos, amplitude, angle)
 
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _references(ctrl, duration, mx, qpos, amplitude, angle):
     def one(q, amp, ang):
         d = mjx.make_data(mx)
         terms = sim.terms_from_mjx_data(ctrl.robot, mx, sim.smooth(mx, d.replace(qpos=q)))
         return scenarios.tracking(terms.pos, terms.rot, duration=duration, amplitude=amp,
                                   angle=ang)
 
-    return jax.jit(jax.vmap(one))(qpos, amplitude, angle)
+    return jax.vmap(one)(qpos, amplitude, angle)
 
 
 def task_set(

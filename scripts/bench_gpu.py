@@ -38,6 +38,13 @@ def parse_args(argv=None):
                         " --quick: 2,4)")
     p.add_argument("--steps", type=int, default=None, help="steps per run (default 200; quick 5)")
     p.add_argument("--formulation", default="rhqp", choices=("rhqp", "hqp", "osf"))
+    p.add_argument("--solver", default="ipm", choices=("ipm", "admm"),
+                   help="level QP solver (cascade.CascadeConfig.qp)")
+    p.add_argument("--ipm-iters", type=int, default=None, help="interior-point iterations")
+    p.add_argument("--admm-iters", type=int, default=None, help="ADMM iterations")
+    p.add_argument("--no-warm-active-set", action="store_true",
+                   help="CascadeConfig(warm_active_set=False): no active-set fast path (under "
+                        "vmap lax.cond runs both branches)")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per measurement (best)")
     p.add_argument("--chunk", type=int, default=None,
                    help="envs per lax.map chunk per device (default: whole batch on GPU, 64 CPU)")
@@ -76,7 +83,15 @@ def main(argv=None) -> int:
     nd = len(devices)
     robot = robot_mod.load()
     mx = dynamics.put_model(robot)
-    ctrl = controller.paper_controller(robot, a.formulation)
+    from hqp_jax import ipm, qp
+
+    if a.solver == "ipm":
+        solver = ipm.IPMSettings() if a.ipm_iters is None else ipm.IPMSettings(iters=a.ipm_iters)
+    else:
+        solver = qp.ADMMSettings() if a.admm_iters is None else qp.ADMMSettings(
+            iters=a.admm_iters)
+    ctrl = controller.paper_controller(robot, a.formulation, qp=solver,
+                                       warm_active_set=not a.no_warm_active_set)
     ref = sim.home_tracking(ctrl, mx)
     act = np.asarray(robot.act_dof)
     gear = np.asarray(robot.gear)
@@ -97,6 +112,7 @@ def main(argv=None) -> int:
     info = dict(
         device=str(devices[0].device_kind), platform=devices[0].platform, n_devices=nd,
         jax=jax.__version__, host=platform.node(), formulation=a.formulation, steps=steps,
+        solver=repr(solver), warm_active_set=not a.no_warm_active_set,
         dtype="float64" if a.x64 else "float32", repeats=a.repeats, results=[],
     )
     print(f"[bench_gpu] {nd} x {info['device']} ({info['platform']}), jax {jax.__version__}, "
