@@ -33,6 +33,8 @@ def parse_args(argv=None):
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--no-remat", action="store_true")
+    p.add_argument("--no-warmup", action="store_true",
+                   help="no untimed run before the timed ones (compilation is AOT anyway)")
     p.add_argument("--x64", action="store_true")
     p.add_argument("--json")
     a = p.parse_args(argv)
@@ -87,7 +89,8 @@ def main(argv=None) -> int:
             comp = jax.jit(fn).lower(theta, inputs).compile()
             row[f"{name}_compile_s"] = time.perf_counter() - t0
             row[f"{name}_memory"] = _mem(comp)
-            jax.block_until_ready(comp(theta, inputs))
+            if not a.no_warmup:
+                jax.block_until_ready(comp(theta, inputs))
             ts = []
             for _ in range(a.repeats):
                 t0 = time.perf_counter()
@@ -97,6 +100,7 @@ def main(argv=None) -> int:
             row[f"{name}_peak_bytes"] = _peak(dev)
             leaves = jax.tree.leaves(out)
             row[f"{name}_finite"] = bool(all(np.all(np.isfinite(np.asarray(x))) for x in leaves))
+            row[f"{name}_value"] = [np.asarray(x).tolist() for x in leaves]
         row["ratio"] = row["gradient_s"] / row["forward_s"]
         row["forward_env_steps_per_s"] = b * a.steps / row["forward_s"]
         results.append(row)
