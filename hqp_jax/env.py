@@ -37,13 +37,19 @@ the torque box of the cascade holds whatever the targets and gains are.
 
 **Observation** (``observation_size = 2 nv + 6 n_h + A``)::
 
-    [q − q_home (nv), 0.1 q̇ (nv), (g_p,i − p_i) / 0.1 m (3 n_h), log(G_i R_iᵀ) (3 n_h), a_prev (A)]
+    [q − q_home (nv), 0.1 q̇ (nv), (g_p,i − p_i) / d_ref (3 n_h), log(G_i R_iᵀ) (3 n_h), a_prev (A)]
 
 **Reward** per policy step, with ``e_p,i = ‖g_p,i − p_i‖`` [m] and ``e_r,i = ‖log(G_i R_iᵀ)‖``
 [rad] at the end of the step::
 
     r = − Σ_i e_p,i / d_ref − w_rot Σ_i e_r,i + w_bonus · (fraction of hands within tolerance)
+        + w_progress Σ_i [(e⁻_p,i − e_p,i) / d_ref + w_rot (e⁻_r,i − e_r,i)]
         − w_smooth ‖a − a_prev‖² / A − w_tau · mean over substeps and joints of (τ_j / τ̄_j)²
+
+(``e⁻`` the errors at the start of the step). The progress term is the potential difference
+``w_progress (Φ(s') − Φ(s))`` of ``Φ = −Σ_i (e_p,i / d_ref + w_rot e_r,i)`` (shaping with γ = 1,
+Ng et al. 1999: it telescopes over an episode, so it hardly changes which policy is best) and
+credits each action with what it achieved at once.
 
 A non-finite state ends the episode with ``− fail_penalty``.
 
@@ -168,7 +174,8 @@ class ReachConfig:
         init_qpos_noise: uniform initial joint noise around home [rad | m].
         pos_tol, rot_tol: a hand within both has reached its goal [m, rad].
         dist_ref: position error scale of the reward [m].
-        w_rot, w_bonus, w_smooth, w_tau: reward weights (see the module docstring).
+        w_rot, w_bonus, w_progress, w_smooth, w_tau: reward weights (see the module
+            docstring).
         fail_penalty: reward subtracted when the state goes non-finite.
     """
 
@@ -192,6 +199,7 @@ class ReachConfig:
     dist_ref: float = 0.1
     w_rot: float = 0.5
     w_bonus: float = 1.0
+    w_progress: float = 10.0
     w_smooth: float = 0.01
     w_tau: float = 0.1
     fail_penalty: float = 10.0
@@ -207,7 +215,8 @@ class ReachConfig:
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
         for name in ("posture_kp", "posture_kv", "goal_pos_range", "goal_rot_range",
-                     "init_qpos_noise", "w_rot", "w_bonus", "w_smooth", "w_tau", "fail_penalty"):
+                     "init_qpos_noise", "w_rot", "w_bonus", "w_progress", "w_smooth", "w_tau",
+                     "fail_penalty"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
@@ -530,14 +539,17 @@ class ReachEnv:
         nxt = core._replace(data=d, cstate=cstate, hand_pos=hand_pos, hand_rot=hand_rot,
                             prev_action=a, t=core.t + 1)
 
+        e_p0, e_r0 = self._errors(core)
         e_p, e_r = self._errors(nxt)
         dp = jnp.linalg.norm(e_p, axis=-1)  # (n_h,)
         dr = jnp.linalg.norm(e_r, axis=-1)
+        progress = (jnp.sum(jnp.linalg.norm(e_p0, axis=-1) - dp) / c.dist_ref
+                    + c.w_rot * jnp.sum(jnp.linalg.norm(e_r0, axis=-1) - dr))
         within = ((dp < c.pos_tol) & (dr < c.rot_tol)).astype(dtype)
         finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
         smooth = jnp.sum((a - core.prev_action) ** 2) / self.action_size
         reward = (-jnp.sum(dp) / c.dist_ref - c.w_rot * jnp.sum(dr) + c.w_bonus * jnp.mean(within)
-                  - c.w_smooth * smooth - c.w_tau * agg["tau_sq"])
+                  + c.w_progress * progress - c.w_smooth * smooth - c.w_tau * agg["tau_sq"])
         reward = jnp.where(finite, reward, -c.fail_penalty).astype(dtype)
         _, _, kp = self._split_action(a, dtype)
         metrics = dict(

@@ -19,7 +19,8 @@ Outputs in ``--out`` (each written atomically):
 * ``progress.json`` — finished chunks, their rows, the checkpoint to resume from.
 * ``rewards.csv`` — one row per chunk: env steps, wall time, steps/s, mean training-episode
   return (Brax's logger: the last ≤ 100 finished episodes), per-step position / orientation
-  error, success fraction, max |τ|/τ̄ per step.
+  error, success fraction, and the per-step max |τ|/τ̄ (max over joints and substeps),
+  averaged over the episodes' steps.
 * ``reward_curve.png``, ``params.npz`` (final parameters, ``hqp_jax.checkpoint.save_tree`` with
   the network / env settings in its meta), ``summary.json`` (env steps/s, physics steps/s,
   first / last return, wall time).
@@ -61,15 +62,18 @@ PRESETS = {
         hidden=(32, 32), learning_rate=1e-3, entropy_cost=1e-3, discounting=0.95,
         cascade="default",
     ),
-    # One GPU: 2048 envs, 50 Hz policy, 1.5 s episodes, 20 chunks.
+    # One GPU: 4096 envs, 50 Hz policy, 1 s episodes (one per env and chunk), 15 chunks of 5
+    # iterations (3.1 M policy steps = 61 M controlled physics steps); the "fast" cascade (no
+    # warm active-set branch, 25 IPM iterations, float32 tolerances) ran 2.3e5 physics steps/s
+    # inside PPO on an H200.
     "gpu": dict(
-        num_envs=2048, substeps=20, episode_length=75, chunks=20, iters_per_chunk=3,
-        unroll_length=15, batch_size=512, num_minibatches=4, updates_per_batch=4,
-        hidden=(128, 128), learning_rate=5e-4, entropy_cost=1e-3, discounting=0.97,
-        cascade="nowarm",
+        num_envs=4096, substeps=20, episode_length=50, chunks=15, iters_per_chunk=5,
+        unroll_length=10, batch_size=256, num_minibatches=16, updates_per_batch=4,
+        hidden=(128, 128), learning_rate=1e-3, entropy_cost=1e-3, discounting=0.97,
+        cascade="fast",
     ),
 }
-CASCADES = ("default", "nowarm", "fast", "osf")
+CASCADES = ("default", "nowarm", "fast")
 COLUMNS = ("chunk", "env_steps", "wall_s", "sps", "episode_return", "episode_length",
            "pos_err_mm", "rot_err_deg", "success", "tau_ratio")
 
@@ -87,9 +91,7 @@ def parse_args(argv=None):
             p.add_argument("--cascade", choices=CASCADES,
                            help="controller solver: default (IPM + warm active set), nowarm "
                                 "(IPM only: under vmap the warm path runs both branches), fast "
-                                "(nowarm, 25 IPM iterations, float32 tolerances), osf (Khatib's "
-                                "operational-space formulation: closed form, no torque box, "
-                                "only the final clip; a cheap stand-in for plumbing tests)")
+                                "(nowarm, 25 IPM iterations, float32 tolerances)")
         else:
             p.add_argument(f"--{k.replace('_', '-')}", type=type(v), help=f"{k} (preset value "
                            "unless given)")
@@ -126,8 +128,6 @@ def make_env(cfg: dict):
     kw = {}
     if cfg["cascade"] in ("nowarm", "fast"):
         kw["warm_active_set"] = False
-    if cfg["cascade"] == "osf":
-        kw["formulation"] = "osf"
     if cfg["cascade"] == "fast":
         kw["qp"] = ipm.IPMSettings(iters=25, eps_abs=1e-4, eps_rel=1e-4)
     ctrl = controller.Controller(rob, controller.paper_levels(rob, rob.dof_names),
@@ -228,7 +228,7 @@ def write_outputs(out: pathlib.Path, cfg: dict, prog: dict, template, device: st
         "first_pos_err_mm": finite[0]["pos_err_mm"] if finite else float("nan"),
         "last_pos_err_mm": finite[-1]["pos_err_mm"] if finite else float("nan"),
         "last_success": finite[-1]["success"] if finite else float("nan"),
-        "max_tau_ratio": max(r["tau_ratio"] for r in rows),
+        "max_row_tau_ratio": max((r["tau_ratio"] for r in finite), default=float("nan")),
         "resumed_runs": prog.get("runs", 1) - 1,
         "config": cfg,
     }

@@ -222,7 +222,7 @@ def test_ppo_smoke_end_to_end(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["chunks"] == 3 and s["env_steps"] == 3 * 2 * 64
     assert s["env_steps_per_s"] > 0 and np.isfinite(s["first_return"])
-    assert np.isfinite(s["last_return"]) and s["max_tau_ratio"] <= 1.0 + 1e-6
+    assert np.isfinite(s["last_return"]) and s["max_row_tau_ratio"] <= 1.0 + 1e-6
     rows = (out / "rewards.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + 3
     for name in ("reward_curve.png", "params.npz", "progress.json", "config.json"):
