@@ -293,7 +293,10 @@ def _null_basis(R: jax.Array, n_x: int, rank_tol: float) -> tuple[jax.Array, jax
     nonzero = sq > 0
     norms = jnp.sqrt(jnp.where(nonzero, sq, 1.0))
     Rn = jnp.where(nonzero, R / norms, 0.0)
-    Z, free = _null_basis_normalized(Rn, rank_tol)
+    # The numerically-zero eigenvalues of the Gram matrix sit at ~n·ε of its scale: in
+    # float32 (ε ≈ 1.2e-7) far above the float64-sized default rank_tol.
+    tol = max(rank_tol, 100.0 * float(jnp.finfo(R.dtype).eps))
+    Z, free = _null_basis_normalized(Rn, tol)
     return Z, jnp.sum(free).astype(jnp.int32)
 
 
@@ -360,7 +363,8 @@ def _warm_level_core(settings, eq_rows, problem, warm, warm_y):
     non-zero multiplier), solved exactly and certified by the KKT conditions; the interior
     point runs only when the certificate fails (``lax.cond``: on a single instance only the
     taken branch runs; under vmap both do and the result is selected)."""
-    thr = 1e-9 * (1.0 + jnp.max(jnp.abs(warm_y)))
+    f64 = jnp.finfo(problem.q.dtype).bits >= 64
+    thr = (1e-9 if f64 else 1e-4) * (1.0 + jnp.max(jnp.abs(warm_y)))
     zc, yc, ok = qpsolve.active_set_solve(problem, warm_y < -thr, warm_y > thr)
 
     def fast_sol():

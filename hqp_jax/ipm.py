@@ -236,8 +236,11 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
     y = (z_u - z_l + fe * (Sel.T @ nu)) * r / c
     z = jnp.clip(A @ x, jnp.where(l_fin, l, -jnp.inf), jnp.where(u_fin, u, jnp.inf))
     prim, dual, ptol, dtol = qpmod._residuals(qp, x, z, y)
-    solved = (prim <= settings.eps_abs + settings.eps_rel * ptol) & (
-        dual <= settings.eps_abs + settings.eps_rel * dtol)
+    # float32 cannot resolve residuals below ~1e-6 of the data's scale: its SOLVED test uses
+    # tolerances of at least 1e-5 (float64 keeps the settings as given).
+    e_abs = settings.eps_abs if f64 else max(settings.eps_abs, 1e-5)
+    e_rel = settings.eps_rel if f64 else max(settings.eps_rel, 1e-5)
+    solved = (prim <= e_abs + e_rel * ptol) & (dual <= e_abs + e_rel * dtol)
     ny = qpmod._inf_norm(y)
     yn = y / jnp.maximum(ny, 1e-300)
     cert = qpmod.ADMMSettings(eps_prim_inf=settings.eps_prim_inf)
