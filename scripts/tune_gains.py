@@ -69,6 +69,7 @@ def parse_args(argv=None):
                    help="tracking loop duration [s] (the rollout covers --steps of it)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--sweep", help="a gain_sweep.py --out folder: add its best row")
+    p.add_argument("--formulation", default="rhqp", choices=("rhqp", "hqp", "osf"))
     p.add_argument("--x64", action="store_true", help="float64 (default float32)")
     p.add_argument("--sleep-after-iter", type=float, default=0.0, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
@@ -82,7 +83,7 @@ def parse_args(argv=None):
 
 def run_config(a) -> dict:
     keys = ("iters", "batch", "steps", "grid", "grid_reps", "eval", "lr", "effort", "noise",
-            "duration", "seed", "x64")
+            "duration", "seed", "x64", "formulation")
     return {k: getattr(a, k) for k in keys}
 
 
@@ -138,7 +139,7 @@ def main(argv=None) -> int:
 
     robot = robot_mod.load()
     mx = dynamics.put_model(robot)
-    ctrl = controller.paper_controller(robot)
+    ctrl = controller.paper_controller(robot, a.formulation)
     box = tuning.GainBox()
     dt = float(robot.model.opt.timestep)
     duration = a.duration
@@ -146,7 +147,7 @@ def main(argv=None) -> int:
     dev = jax.devices()[0]
     print(f"[tune_gains] {a.iters} iterations x {a.batch} tasks, {a.steps} steps "
           f"({a.steps * dt:.2f} s of {duration:.2f} s loops), "
-          f"{'float64' if a.x64 else 'float32'}, {dev.platform}",
+          f"{'float64' if a.x64 else 'float32'}, {a.formulation}, {dev.platform}",
           file=sys.stderr)
 
     def tasks(n, seed):

@@ -1,5 +1,7 @@
-"""scripts/tune_gains.py end to end on the CPU (tiny settings): kill after the first
-iteration's checkpoint, resume, and get exactly what an uninterrupted run gets."""
+"""scripts/tune_gains.py end to end on the CPU (tiny settings, the osf formulation so that the
+three runs compile in seconds — the cascade's gradients are tested in tests/test_tuning.py):
+kill after the first iteration's checkpoint, resume, and get exactly what an uninterrupted run
+gets."""
 
 import json
 import os
@@ -17,7 +19,8 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 def _cmd(out, *extra):
     return [sys.executable, str(ROOT / "scripts" / "tune_gains.py"), "--quick", "--out",
-            str(out), "--iters", "2", "--steps", "20", "--grid", "0", "--eval", "2", *extra]
+            str(out), "--iters", "2", "--steps", "20", "--grid", "2", "--eval", "2",
+            "--formulation", "osf", *extra]
 
 
 @pytest.mark.timeout(900)
@@ -47,6 +50,8 @@ def test_tune_gains_kill_resume_and_outputs(tmp_path):
     b = json.loads((resumed / "summary.json").read_text())
     assert a["loss_first"] == b["loss_first"] and a["loss_last"] == b["loss_last"]
     assert a["held_out"] == b["held_out"]
+    assert set(a["held_out"]) == {"paper", "tuned", "grid_best"}
+    assert (full / "grid.csv").read_text() == (resumed / "grid.csv").read_text()
     tuned = a["held_out"]["tuned"]
     assert np.isfinite(tuned["score_mm"]) and tuned["nonfinite_envs"] == 0
     assert (tuned["kp"], tuned["kv"], tuned["kvj"]) != (100.0, 5.0, 10.0)  # θ moved
