@@ -465,6 +465,10 @@ def solve(
     finite = _finite((terms, levels, bounds))
     ordered = jnp.all(bounds.tau_min <= bounds.tau_max)
     safe_terms, safe_levels, safe_bounds = _sanitize((terms, levels, bounds))
+    # M is symmetric by definition; a slightly (or badly) asymmetric input is used through its
+    # symmetric part, so that every factorization below sees the same matrix (osf's Cholesky
+    # reads one triangle only; found by scripts/fuzz.py).
+    safe_terms = safe_terms._replace(M=0.5 * (safe_terms.M + safe_terms.M.T))
     # Every formulation factors M (M⁻¹, the Cholesky coordinates): a finite M that is not
     # positive definite (a corrupted model or state) is rejected like non-finite input.
     pd = jnp.all(jnp.isfinite(jnp.linalg.cholesky(safe_terms.M)))

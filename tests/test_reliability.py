@@ -468,7 +468,7 @@ def test_task_spec_errors():
 def test_not_positive_definite_mass_matrix_is_rejected(formulation):
     """A finite M that is not positive definite (negated, zero, indefinite: a corrupted model
     or state; found by scripts/fuzz.py) gives the finite, limit-respecting fallback torque and
-    the INVALID_MODEL bit, never NaN."""
+    the INVALID_MODEL bit, never NaN; an asymmetric one is used through its symmetric part."""
     ctrl, t, p = _clean(formulation)
     f = step(formulation)
     M = np.asarray(t.M)
@@ -479,6 +479,13 @@ def test_not_positive_definite_mass_matrix_is_rejected(formulation):
         assert_safe_torque(tau, p.bounds)
         assert status_of(info) == cascade.INVALID_MODEL, status_of(info)
         assert_finite_tree((state, info.qdd, info.clip))
+    # Asymmetric M with a positive-definite symmetric part (osf gave NaN: its Cholesky read one
+    # triangle; found by scripts/fuzz.py): used through the symmetric part, finite and bounded.
+    K = np.triu(np.ones_like(M), 1) * 0.5 * np.max(np.abs(M))
+    tau, info, state = f(t._replace(M=jnp.asarray(M + K - K.T)), p, ctrl.init_state())
+    assert_safe_torque(tau, p.bounds)
+    assert not status_of(info) & (cascade.INVALID_MODEL | cascade.NON_FINITE_INPUT)
+    assert_finite_tree((state, info.qdd, info.clip))
 
 
 @pytest.mark.timeout(120)
