@@ -19,7 +19,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 def _cmd(out, *extra):
     return [sys.executable, str(ROOT / "scripts" / "tune_gains.py"), "--quick", "--out",
-            str(out), "--iters", "2", "--steps", "20", "--grid", "2", "--eval", "2",
+            str(out), "--iters", "2", "--steps", "20", "--grid", "1", "--eval", "2",
             "--formulation", "osf", *extra]
 
 

@@ -80,31 +80,48 @@ CONFIGS = {
 }
 
 
+@functools.cache
+def _step_gradient(name):
+    """(flat gradient, status, torque, bounds, fd pairs) of the 3-level step in one mode."""
+    ctrl, x0, loss, p = _step_problem(CONFIGS[name])
+    (val, (tau, info)), g = jax.jit(jax.value_and_grad(loss, has_aux=True))(x0)
+    flat = np.concatenate([np.ravel(a) for a in jax.tree.leaves(g)])
+    f = jax.jit(lambda x: loss(x)[0])
+    rng = np.random.default_rng(0)
+    fd = [_fd_check(f, x0, g, rng, eps=1e-6) for _ in range(2)]
+    return flat, int(info.status), np.asarray(tau), np.asarray(p.bounds.tau_max), fd
+
+
+def _check_mode(name):
+    flat, status, tau, lim, fd = _step_gradient(name)
+    assert np.all(np.isfinite(flat)), name
+    assert status == cascade.OK, (name, status)
+    assert np.any(np.abs(tau) >= lim * (1 - 1e-9)), "no torque bound active"
+    for an, f in fd:
+        assert abs(an - f) <= RTOL * max(abs(f), 1e-8), (name, an, f)
+    ref = _step_gradient("ipm_implicit")[0]
+    np.testing.assert_allclose(flat, ref, rtol=1e-6, atol=1e-9 * np.max(np.abs(ref)),
+                               err_msg=name)
+
+
 @pytest.mark.timeout(400)
-def test_three_level_cascade_step_gradient_matches_fd_in_every_mode():
+@pytest.mark.parametrize("name", ["fast_path", "ipm_implicit"])
+def test_three_level_cascade_step_gradient_matches_fd(name):
     """A 3-level cascade step with active torque bounds: d loss / d (q, q̇, per-row kp, level-2
     target) — through MJX kinematics, the task rows, every QP and the null-space hand-over —
-    equals central differences (1e-3 rel) in the fast-path, unrolled and implicit modes, and
-    the modes agree with each other (1e-6 rel)."""
-    rng = np.random.default_rng(0)
-    grads = {}
-    for name, cfg in CONFIGS.items():
-        ctrl, x0, loss, p = _step_problem(cfg)
-        (val, (tau, info)), g = jax.jit(jax.value_and_grad(loss, has_aux=True))(x0)
-        flat = np.concatenate([np.ravel(a) for a in jax.tree.leaves(g)])
-        assert np.all(np.isfinite(flat)), name
-        assert int(info.status) == cascade.OK, (name, int(info.status))
-        lim = np.asarray(p.bounds.tau_max)
-        assert np.any(np.abs(np.asarray(tau)) >= lim * (1 - 1e-9)), "no torque bound active"
-        f = jax.jit(lambda x, loss=loss: loss(x)[0])
-        for _ in range(2):
-            an, fd = _fd_check(f, x0, g, rng, eps=1e-6)
-            assert abs(an - fd) <= RTOL * max(abs(fd), 1e-8), (name, an, fd)
-        grads[name] = flat
-    ref = grads["ipm_implicit"]
-    for name, flat in grads.items():
-        np.testing.assert_allclose(flat, ref, rtol=1e-6, atol=1e-9 * np.max(np.abs(ref)),
-                                   err_msg=name)
+    equals central differences (1e-3 rel) on the default warm active-set path and with the
+    interior point's implicit derivative, and the two agree (1e-6 rel). (Unrolled vs implicit
+    at the QP level: tests/test_qp.py; through the cascade: the slow test below.)"""
+    _check_mode(name)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(400)
+def test_three_level_cascade_step_gradient_unrolled_ipm():
+    """The same with the interior point's iterations differentiated (``grad="unrolled"``):
+    finite with active bounds (it was NaN before the safe row norms and the double-where of the
+    frozen iterations), FD-consistent and equal to the implicit derivative (1e-6 rel)."""
+    _check_mode("ipm_unrolled")
 
 
 @functools.lru_cache(maxsize=1)
