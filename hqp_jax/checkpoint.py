@@ -6,6 +6,8 @@ leaves either the old file or the new one, never a truncated one. A rerun reads 
 and continues from there.
 
 * :func:`write_text` / :func:`write_bytes` — atomic file writes.
+* :func:`pin_config` — the run definition stored next to the results; a rerun with another
+  one is detected (so results of two definitions are never mixed).
 * :func:`save_tree` / :func:`load_tree` — a pytree of arrays (and Python scalars) as one
   ``.npz`` (leaves in ``tree_flatten`` order) plus a JSON ``meta`` dict; ``load_tree`` needs a
   template pytree of the same structure (e.g. the freshly initialised state of the job).
@@ -42,6 +44,20 @@ def write_bytes(path: str | os.PathLike, data: bytes) -> None:
 def write_text(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` (UTF-8) to ``path`` atomically."""
     write_bytes(path, text.encode("utf-8"))
+
+
+def pin_config(path: str | os.PathLike, cfg: dict) -> dict | None:
+    """Store the JSON-able run definition ``cfg`` at ``path`` if absent (atomically).
+
+    Returns ``None`` when ``path`` now holds ``cfg``, else the different definition stored there
+    (the caller refuses to continue).
+    """
+    path = pathlib.Path(path)
+    if path.exists():
+        old = json.loads(path.read_text())
+        return None if old == cfg else old
+    write_text(path, json.dumps(cfg, indent=1))
+    return None
 
 
 def save_tree(path: str | os.PathLike, tree, meta: dict | None = None) -> None:

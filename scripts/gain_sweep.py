@@ -213,15 +213,11 @@ def main(argv=None) -> int:
     out = pathlib.Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = sweep_config(a)
-    cfg_path = out / "config.json"
-    if cfg_path.exists():
-        old = json.loads(cfg_path.read_text())
-        if old != cfg:
-            print(f"error: {out} holds a sweep with a different config:\n  {old}\nvs\n  {cfg}\n"
-                  "use another --out", file=sys.stderr)
-            return 2
-    else:
-        checkpoint.write_text(cfg_path, json.dumps(cfg, indent=1))
+    old = checkpoint.pin_config(out / "config.json", cfg)
+    if old is not None:
+        print(f"error: {out} holds a sweep with a different config:\n  {old}\nvs\n  {cfg}\n"
+              "use another --out", file=sys.stderr)
+        return 2
 
     import jax
 

@@ -246,14 +246,11 @@ def main(argv=None) -> int:
         for p in (cfg_path, prog_path):
             if p.exists():
                 p.unlink()
-    if cfg_path.exists():
-        old = json.loads(cfg_path.read_text())
-        if old != cfg:
-            log(f"error: {out} holds a run with other settings:\n  {old}\nvs\n  {cfg}\n"
-                "use another --out or --fresh")
-            return 2
-    else:
-        checkpoint.write_text(cfg_path, json.dumps(cfg, indent=1))
+    old = checkpoint.pin_config(cfg_path, cfg)
+    if old is not None:
+        log(f"error: {out} holds a run with other settings:\n  {old}\nvs\n  {cfg}\n"
+            "use another --out or --fresh")
+        return 2
     prog = json.loads(prog_path.read_text()) if prog_path.exists() else {
         "chunks_done": 0, "rows": [], "ckpt": None, "runs": 0, "wall_s": 0.0}
     t_start = time.time()

@@ -117,15 +117,11 @@ def main(argv=None) -> int:
     out = pathlib.Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = run_config(a)
-    cfg_path = out / "config.json"
-    if cfg_path.exists():
-        old = json.loads(cfg_path.read_text())
-        if old != cfg:
-            print(f"error: {out} holds a run with another config:\n  {old}\nvs\n  {cfg}",
-                  file=sys.stderr)
-            return 2
-    else:
-        checkpoint.write_text(cfg_path, json.dumps(cfg, indent=1))
+    old = checkpoint.pin_config(out / "config.json", cfg)
+    if old is not None:
+        print(f"error: {out} holds a run with another config:\n  {old}\nvs\n  {cfg}",
+              file=sys.stderr)
+        return 2
 
     import jax
 

@@ -39,3 +39,11 @@ def test_tree_round_trip_and_shape_check(tmp_path):
         checkpoint.load_tree(tmp_path / "t.npz", {"w": np.zeros(6), "b": tree["b"]})
     with pytest.raises(ValueError, match="leaves"):
         checkpoint.load_tree(tmp_path / "t.npz", {"w": tree["w"]})
+
+
+def test_pin_config_stores_once_and_reports_a_different_definition(tmp_path):
+    p = tmp_path / "config.json"
+    assert checkpoint.pin_config(p, {"n": 3, "seed": 0}) is None
+    assert checkpoint.pin_config(p, {"n": 3, "seed": 0}) is None
+    assert checkpoint.pin_config(p, {"n": 4, "seed": 0}) == {"n": 3, "seed": 0}
+    assert checkpoint.pin_config(p, {"n": 3, "seed": 0}) is None  # the stored one is kept
