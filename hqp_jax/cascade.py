@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -91,6 +92,14 @@ class CascadeConfig:
         warm_active_set: try the previous step's active set first (exact KKT solve +
             certificate), falling back to the full solver (``lax.cond``) — the real-time
             fast path; results are the same either way (to the certificate's 1e-9).
+        batch_axis: name of the ``vmap`` axis the cascade runs under, or ``None``. Under a
+            plain ``vmap`` the fast path's ``lax.cond`` becomes a select, so every env pays
+            for the interior point too. With the axis named (``sim``'s batched rollouts vmap
+            over ``sim.BATCH_AXIS``), the envs whose certificate failed are gathered and the
+            interior point runs only on them, in rounds of ``fallback_capacity`` × batch envs
+            (none when every env certified). Same result per env as without it; needs the
+            axis bound (calling it outside such a ``vmap`` is a trace-time error).
+        fallback_capacity: envs per interior-point round, as a fraction of the batch (0, 1].
         rank_tol: eigenvalue threshold (relative to the largest) of the row-normalized Gram
             matrix below which a direction counts as free (null space).
         freeze_tol: a bound row is frozen for lower levels when its multiplier exceeds
@@ -108,6 +117,8 @@ class CascadeConfig:
     qp: ipm.IPMSettings | qpsolve.ADMMSettings = ipm.IPMSettings()
     reg_qp: ipm.IPMSettings | qpsolve.ADMMSettings | None = None
     warm_active_set: bool = True
+    batch_axis: str | None = None
+    fallback_capacity: float = 1 / 16
     rank_tol: float = 1e-11
     freeze_tol: float = 1e-7
     active_tol: float = 1e-6
@@ -130,6 +141,11 @@ class CascadeConfig:
             if not (isinstance(v, ipm.IPMSettings | qpsolve.ADMMSettings) or
                     (v is None and name == "reg_qp")):
                 raise TypeError(f"{name} must be IPMSettings or ADMMSettings, got {v!r}")
+        if self.batch_axis is not None and not isinstance(self.batch_axis, str):
+            raise TypeError(f"batch_axis must be a str or None, got {self.batch_axis!r}")
+        if not 0.0 < self.fallback_capacity <= 1.0:
+            raise ValueError(
+                f"fallback_capacity must lie in (0, 1], got {self.fallback_capacity!r}")
         for name in ("rank_tol", "freeze_tol", "active_tol", "clip_tol", "fallback_damping"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -171,6 +187,7 @@ class LevelInfo(NamedTuple):
     status: jax.Array  # () int32, hqp_jax.qp status code
     n_active: jax.Array  # () int32, bound rows active (|y| > freeze threshold) at this level
     n_free: jax.Array  # () int32, dimension of the null space this level optimized over
+    fast: jax.Array  # () bool, the warm active set was certified: no iterative solve was needed
 
 
 class CascadeInfo(NamedTuple):
@@ -331,10 +348,12 @@ def _null_basis_normalized_jvp(rank_tol, primals, tangents):
     return (Z, mask), (dZ, jnp.zeros_like(mask))
 
 
-def _reduced_solve(P, q, C, lo, hi, x0, Z, warm_x, warm_y, settings, eq_rows=(), fast=False):
+def _reduced_solve(P, q, C, lo, hi, x0, Z, warm_x, warm_y, settings, eq_rows=(), fast=False,
+                   batch=(None, 1.0)):
     """Solve min ½xᵀPx + qᵀx s.t. lo ≤ C x ≤ hi over x = x0 + Z z; returns (x, sol).
 
-    ``eq_rows`` (static) are the equality rows (the dynamics rows of hqp)."""
+    ``eq_rows`` (static) are the equality rows (the dynamics rows of hqp); ``batch`` (static)
+    is ``(batch_axis, fallback_capacity)`` of the fast path."""
     Pz = Z.T @ P @ Z
     Pz = 0.5 * (Pz + Pz.T)
     qz = Z.T @ (P @ x0 + q)
@@ -350,7 +369,7 @@ def _reduced_solve(P, q, C, lo, hi, x0, Z, warm_x, warm_y, settings, eq_rows=(),
         if not fast:
             sol = ipm.solve(problem, settings, warm, eq_rows=eq_rows)
         else:
-            sol = _warm_level_solve(settings, eq_rows, problem, warm, warm_y)
+            sol = _warm_level_solve(settings, eq_rows, batch, problem, warm, warm_y)
     else:
         zw = Z.T @ (warm_x - x0)
         warm = qpsolve.QPState(x=zw, z=jnp.clip(Az @ zw, lz, uz), y=warm_y)
@@ -358,11 +377,12 @@ def _reduced_solve(P, q, C, lo, hi, x0, Z, warm_x, warm_y, settings, eq_rows=(),
     return x0 + Z @ sol.x, sol
 
 
-def _warm_level_core(settings, eq_rows, problem, warm, warm_y):
+def _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y):
     """Fast path of a level: the previous control step's active set (rows with a clearly
     non-zero multiplier), solved exactly and certified by the KKT conditions; the interior
     point runs only when the certificate fails (``lax.cond``: on a single instance only the
-    taken branch runs; under vmap both do and the result is selected)."""
+    taken branch runs; under a plain vmap both do and the result is selected; under a vmap
+    over the named ``batch`` axis only the failed envs, see :func:`_compacted_fallback`)."""
     f64 = jnp.finfo(problem.q.dtype).bits >= 64
     thr = (1e-9 if f64 else 1e-4) * (1.0 + jnp.max(jnp.abs(warm_y)))
     zc, yc, ok = qpsolve.active_set_solve(problem, warm_y < -thr, warm_y > thr)
@@ -373,7 +393,42 @@ def _warm_level_core(settings, eq_rows, problem, warm, warm_y):
         return qpsolve.QPSolution(zc, zcl, yc, prim, dual,
                                   jnp.asarray(qpsolve.SOLVED, jnp.int32), jnp.asarray(True))
 
-    return jax.lax.cond(ok, fast_sol, lambda: ipm.solve(problem, settings, warm, eq_rows=eq_rows))
+    def full(pr, w):
+        return ipm.solve(pr, settings, w, eq_rows=eq_rows)
+
+    axis, capacity = batch
+    if axis is None:
+        return jax.lax.cond(ok, fast_sol, lambda: full(problem, warm))
+    slow = _compacted_fallback(full, axis, capacity, ok, (problem, warm))
+    return jax.tree.map(lambda f, s: jnp.where(ok, f, s), fast_sol(), slow)
+
+
+def _compacted_fallback(full, axis: str, capacity: float, ok, args):
+    """``full(*args)`` for the envs of the vmap axis ``axis`` whose ``ok`` is False, computed
+    only for them: the failed envs' arguments are gathered (``all_gather``, an unbatched
+    array of the whole batch), solved ``K = ⌈capacity · B⌉`` at a time in a loop whose trip
+    count ``⌈n_failed / K⌉`` is the same for the whole batch (zero when all certified), and
+    scattered back; each env then reads its own row. Envs that certified get an unused value.
+    Every solve sees only its own env's data, so no env can change another's result."""
+    ok_all = jax.lax.all_gather(ok, axis)  # (B,), unbatched
+    B = ok_all.shape[0]
+    K = max(1, min(B, math.ceil(capacity * B)))
+    rounds_max = -(-B // K)
+    args_all = jax.lax.all_gather(args, axis)
+    failed = jnp.nonzero(~ok_all, size=rounds_max * K, fill_value=B)[0]  # failed first, then B
+    n_failed = jnp.sum(~ok_all)
+    template = jax.eval_shape(full, *jax.tree.map(lambda a: a[0], args_all))
+    buf0 = jax.tree.map(lambda t: jnp.zeros((B,) + t.shape, t.dtype), template)
+
+    def round_(r, buf):
+        idx = jax.lax.dynamic_slice(failed, (r * K,), (K,))
+        sub = jax.tree.map(lambda a: a[jnp.minimum(idx, B - 1)], args_all)
+        out = jax.vmap(full)(*sub)
+        return jax.tree.map(lambda b, o: b.at[idx].set(o, mode="drop"), buf, out)
+
+    buf = jax.lax.fori_loop(0, (n_failed + K - 1) // K, round_, buf0)
+    me = jax.lax.axis_index(axis)
+    return jax.tree.map(lambda b: b[me], buf)
 
 
 # Reverse mode through the lax.cond above would pay for the interior point's derivative even
@@ -381,15 +436,15 @@ def _warm_level_core(settings, eq_rows, problem, warm, warm_y):
 # the level solve carries its own VJP: the implicit KKT derivative at the solution it found
 # (the derivative of the certified active-set solve, and the implicit one of the interior
 # point's), one small linear solve per QP.
-_warm_level_solve = jax.custom_vjp(_warm_level_core, nondiff_argnums=(0, 1))
+_warm_level_solve = jax.custom_vjp(_warm_level_core, nondiff_argnums=(0, 1, 2))
 
 
-def _warm_level_fwd(settings, eq_rows, problem, warm, warm_y):
-    sol = _warm_level_core(settings, eq_rows, problem, warm, warm_y)
+def _warm_level_fwd(settings, eq_rows, batch, problem, warm, warm_y):
+    sol = _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y)
     return sol, (problem, sol, warm, warm_y)
 
 
-def _warm_level_bwd(settings, eq_rows, res, g):
+def _warm_level_bwd(settings, eq_rows, batch, res, g):
     problem, sol, warm, warm_y = res
     grads, _ = qpsolve._solve_implicit_bwd(settings, (problem, sol, None), g)
     return grads, jax.tree.map(jnp.zeros_like, warm), jnp.zeros_like(warm_y)
@@ -521,6 +576,7 @@ def _hierarchy(config, terms, levels, bounds, state):
     infos, xs, ys = [], [], []
     eq_mask = jnp.asarray(lay.rows_eq)
     eq_rows = tuple(i for i, e in enumerate(lay.rows_eq) if e)
+    batch = (config.batch_axis, config.fallback_capacity)
     for k, rows in enumerate(levels):
         G, c = lay.task(rows)
         C, lo, hi = lay.rows_C, lay.rows_lo, lay.rows_hi
@@ -535,10 +591,10 @@ def _hierarchy(config, terms, levels, bounds, state):
         Z, n_free = _null_basis(R, lay.n_x, config.rank_tol)
         x, sol = _reduced_solve(
             G.T @ G, -G.T @ c, C, lo, hi, x, Z, state.x[k], state.y[k], config.qp, eq_rows,
-            config.warm_active_set)
+            config.warm_active_set, batch)
         frozen = _frozen(config, sol.y, C @ x, lo, hi, eqk)
         pins += [G, C * frozen[:, None]]
-        infos.append(_info(sol, frozen, n_free))
+        infos.append(_info(sol, frozen, n_free, _fast_path(config, config.qp)))
         xs.append(x)
         ys.append(sol.y)
     R = jnp.concatenate(pins)
@@ -546,9 +602,9 @@ def _hierarchy(config, terms, levels, bounds, state):
     C, lo, hi = lay.rows_C, lay.rows_lo, lay.rows_hi
     reg_settings = config.reg_qp or config.qp
     x, sol = _reduced_solve(lay.reg_P, lay.reg_q, C, lo, hi, x, Z, state.x[-1], state.y[-1],
-                            reg_settings, eq_rows, config.warm_active_set)
+                            reg_settings, eq_rows, config.warm_active_set, batch)
     frozen = _frozen(config, sol.y, C @ x, lo, hi, eq_mask)
-    infos.append(_info(sol, frozen, n_free))
+    infos.append(_info(sol, frozen, n_free, _fast_path(config, reg_settings)))
     xs.append(x)
     ys.append(sol.y)
     return lay.tau(x), tuple(infos), CascadeState(x=tuple(xs), y=tuple(ys))
@@ -566,7 +622,15 @@ def _frozen(config, y, Cx, lo, hi, eq):
     return ((at_lo | at_hi) & ~eq).astype(Cx.dtype)
 
 
-def _info(sol, frozen, n_free) -> LevelInfo:
+def _fast_path(config, settings) -> bool:
+    """Whether the level solve tries the warm active set first (interior-point levels only)."""
+    return config.warm_active_set and isinstance(settings, ipm.IPMSettings)
+
+
+def _info(sol, frozen, n_free, fast_path: bool) -> LevelInfo:
+    # The fast path marks its certified solution as "polished" (the interior point never does;
+    # ADMM's polish is not a fast path).
+    fast = sol.polished if fast_path else jnp.zeros((), bool)
     return LevelInfo(
         slack=jnp.zeros(0, sol.x.dtype),
         prim_res=sol.prim_res,
@@ -574,6 +638,7 @@ def _info(sol, frozen, n_free) -> LevelInfo:
         status=sol.status.astype(jnp.int32),
         n_active=jnp.sum(frozen).astype(jnp.int32),
         n_free=n_free,
+        fast=fast,
     )
 
 

@@ -647,7 +647,11 @@ def active_set_solve(
     scale = jnp.maximum(1.0, jnp.maximum(_inf_norm(P), _inf_norm(A)))
     Aw = act[:, None] * A
     K0 = jnp.block([[P, Aw.T], [Aw, -jnp.diag(1.0 - act)]])
-    reg = delta * scale
+    # float32: a relative 1e-10 is below ε, and P (a level's GᵀG) is singular on the null space
+    # of its task rows, so the pivots would be round-off and the candidate x garbage along it
+    # (measured: 37 % of level-1 certificates failed in a float32 tracking loop, 0 % at 1e-6;
+    # the refinement against the unregularized matrix removes the bias).
+    reg = (delta if f64 else max(delta, 1e-6)) * scale
     Kr = K0 + jnp.diag(jnp.concatenate([jnp.full(n, reg, dtype), -reg * act]))
     rhs = jnp.concatenate([-q, act * b])
     lu = jax.scipy.linalg.lu_factor(Kr)

@@ -64,7 +64,13 @@ TRACE_NAMES = (
     "status",  # (T,) int32 cascade status bits
     "prim_res",  # (T, K + 1) ADMM primal residual per QP
     "slack_norm",  # (T, K) ‖w_k‖ per task level
+    "fast",  # (T, K + 1) bool per QP: the warm active set was certified (no interior point)
 )
+
+# Name of the env axis of every batched function here (``jax.vmap(axis_name=BATCH_AXIS)``): a
+# controller built with ``CascadeConfig(batch_axis=BATCH_AXIS)`` then runs its interior-point
+# fallback only for the envs whose warm active set failed (see ``cascade.CascadeConfig``).
+BATCH_AXIS = "env"
 
 SAT_FRACTION = 0.999  # |τ| ≥ 0.999 · limit counts as saturated
 
@@ -402,6 +408,8 @@ def rollout(
             "ee_err": lambda: err,
             "status": lambda: status,
             "prim_res": lambda: prim.astype(dtype),
+            "fast": lambda: jnp.stack([li.fast for li in info.levels]) if info.levels
+            else jnp.zeros(0, bool),
             "slack_norm": lambda: jnp.stack(
                 [jnp.linalg.norm(li.slack) for li in info.levels[:k_task]]
             ) if info.levels else jnp.zeros(k_task, dtype),
@@ -540,7 +548,7 @@ def batch_fn(env_fn, chunk: int | None, devices: tuple):
     Every env is computed exactly as on one device, so results are identical."""
 
     def vfn(mx, inputs, *shared):
-        return jax.vmap(lambda e: env_fn(mx, e, *shared))(inputs)
+        return jax.vmap(lambda e: env_fn(mx, e, *shared), axis_name=BATCH_AXIS)(inputs)
 
     local = vfn if chunk is None else map_chunks(vfn, chunk)
     devices = tuple(devices)

@@ -125,7 +125,8 @@ def batch_loss(
     """Mean of :func:`rollout_loss` over a batch (leading axis B of ``inputs``); metrics per
     env. Every env is independent, so ``∂(mean)/∂θ_shared`` is the mean of the envs'."""
     losses, metrics = jax.vmap(
-        lambda e: rollout_loss(ctrl, mx, e, steps, ref, weights, remat))(inputs)
+        lambda e: rollout_loss(ctrl, mx, e, steps, ref, weights, remat),
+        axis_name=sim.BATCH_AXIS)(inputs)
     return jnp.mean(losses), metrics
 
 

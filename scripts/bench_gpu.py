@@ -45,6 +45,9 @@ def parse_args(argv=None):
     p.add_argument("--no-warm-active-set", action="store_true",
                    help="CascadeConfig(warm_active_set=False): no active-set fast path (under "
                         "vmap lax.cond runs both branches)")
+    p.add_argument("--no-compact", action="store_true",
+                   help="CascadeConfig(batch_axis=None): every env runs the interior point "
+                        "(default: only the envs whose warm active set failed)")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per measurement (best)")
     p.add_argument("--chunk", type=int, default=None,
                    help="envs per lax.map chunk per device (default: whole batch on GPU, 64 CPU)")
@@ -91,7 +94,8 @@ def main(argv=None) -> int:
         solver = qp.ADMMSettings() if a.admm_iters is None else qp.ADMMSettings(
             iters=a.admm_iters)
     ctrl = controller.paper_controller(robot, a.formulation, qp=solver,
-                                       warm_active_set=not a.no_warm_active_set)
+                                       warm_active_set=not a.no_warm_active_set,
+                                       batch_axis=None if a.no_compact else sim.BATCH_AXIS)
     ref = sim.home_tracking(ctrl, mx)
     act = np.asarray(robot.act_dof)
     gear = np.asarray(robot.gear)
@@ -113,6 +117,7 @@ def main(argv=None) -> int:
         device=str(devices[0].device_kind), platform=devices[0].platform, n_devices=nd,
         jax=jax.__version__, host=platform.node(), formulation=a.formulation, steps=steps,
         solver=repr(solver), warm_active_set=not a.no_warm_active_set,
+        compacted_fallback=not a.no_compact,
         dtype="float64" if a.x64 else "float32", repeats=a.repeats, results=[],
     )
     print(f"[bench_gpu] {nd} x {info['device']} ({info['platform']}), jax {jax.__version__}, "

@@ -66,12 +66,12 @@ def main(argv=None) -> int:
         jax.config.update("jax_enable_x64", True)
     import numpy as np
 
-    from hqp_jax import controller, dynamics, tuning
+    from hqp_jax import controller, dynamics, sim, tuning
     from hqp_jax import robot as robot_mod
 
     robot = robot_mod.load()
     mx = dynamics.put_model(robot)
-    ctrl = controller.paper_controller(robot)
+    ctrl = controller.paper_controller(robot, batch_axis=sim.BATCH_AXIS)
     dev = jax.devices()[0]
     remat = not a.no_remat
     theta = tuning.log_gains(100.0, 5.0, 10.0)

@@ -244,7 +244,8 @@ def main(argv=None) -> int:
     n_run = 0
     if not all(done):
         mx = dynamics.put_model(robot)
-        ctrl = controller.paper_controller(robot, a.formulation)
+        # The interior-point fallback runs only for the envs whose warm active set failed.
+        ctrl = controller.paper_controller(robot, a.formulation, batch_axis=sim.BATCH_AXIS)
         ref = sim.home_tracking(ctrl, mx, duration=a.duration, amplitude=a.amplitude)
         poses = sim.random_inputs(robot, a.reps, seed=a.seed, qpos_noise=a.noise)
         nf = robot.nf

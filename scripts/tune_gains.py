@@ -135,7 +135,7 @@ def main(argv=None) -> int:
 
     robot = robot_mod.load()
     mx = dynamics.put_model(robot)
-    ctrl = controller.paper_controller(robot, a.formulation)
+    ctrl = controller.paper_controller(robot, a.formulation, batch_axis=sim.BATCH_AXIS)
     box = tuning.GainBox()
     dt = float(robot.model.opt.timestep)
     duration = a.duration

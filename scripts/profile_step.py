@@ -1,0 +1,202 @@
+#!/usr/bin/env python
+"""Where a batched control step spends its time: physics, dynamics terms, cascade, kernels.
+
+For one batch size (``--batch``) and the same random states of the bundled dual-arm model, each
+component below is ``jit(vmap(...))``-compiled ahead of time (compile time reported separately)
+and timed as the median of ``--repeats`` calls after a warm-up call:
+
+* ``physics``: one ``mjx.step`` (the physics-only rollout's per-step cost);
+* ``terms``: the MJX smooth stages + ``dynamics.Terms`` (M, h, frame Jacobians, J̇q̇);
+* ``rows``: the paper's task rows from the terms;
+* ``cascade[VARIANT]``: ``cascade.solve`` on those rows for every ``--variants`` entry
+  (``ipm`` = default interior point 50 it. + warm active set, ``ipm-compact`` = the same with
+  the interior point only for the envs whose warm active set failed, ``ipm-nowarm``,
+  ``ipmN-nowarm`` = N iterations, ``admm``, ``admmN``, ``osf``), ``hqp`` variants with an
+  ``hqp:`` prefix; each controls the same states twice (a cold step, then timed: the step
+  warm-started from the cold step's state, as in a rollout);
+* kernels at the level-QP sizes: ``eigh``, ``cholesky``, ``cho_solve``, ``lu_solve`` of
+  15×15 and 30×30 matrices, and one level-1 QP (15 vars, 30 rows) by the interior point.
+
+Per component: µs per batched call and ns per env. A step of the controlled rollout costs about
+``terms + rows + cascade + physics``. ``--json PATH`` writes everything.
+
+    python scripts/profile_step.py --batch 16384 --json out/profile_gpu.json     # H100 / H200
+    python scripts/profile_step.py --batch 64 --repeats 5                          # dev CPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import platform
+import sys
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+DEFAULT_VARIANTS = "ipm,ipm-compact,ipm-nowarm,ipm20-nowarm,admm,admm100,osf"
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--batch", type=int, default=4096)
+    p.add_argument("--variants", default=DEFAULT_VARIANTS,
+                   help=f"comma-separated cascade variants (default {DEFAULT_VARIANTS})")
+    p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--no-kernels", action="store_true", help="skip the kernel micro-benchmarks")
+    p.add_argument("--x64", action="store_true")
+    p.add_argument("--json")
+    return p.parse_args(argv)
+
+
+def config_of(variant: str) -> tuple[str, dict]:
+    """``[hqp:]NAME`` -> (formulation, CascadeConfig keyword arguments)."""
+    from hqp_jax import ipm, qp
+
+    formulation, _, name = variant.rpartition(":")
+    formulation = formulation or "rhqp"
+    if name == "osf":
+        return "osf", {}
+    from hqp_jax import sim
+
+    warm = not name.endswith("-nowarm")
+    compact = name.endswith("-compact")
+    base = name.removesuffix("-nowarm").removesuffix("-compact")
+    if base.startswith("ipm"):
+        it = int(base[3:]) if base[3:] else None
+        solver = ipm.IPMSettings() if it is None else ipm.IPMSettings(iters=it)
+    elif base.startswith("admm"):
+        it = int(base[4:]) if base[4:] else None
+        solver = qp.ADMMSettings() if it is None else qp.ADMMSettings(iters=it)
+    else:
+        raise SystemExit(f"unknown variant {variant!r}")
+    return formulation, dict(qp=solver, warm_active_set=warm,
+                             batch_axis=sim.BATCH_AXIS if compact else None)
+
+
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    import jax
+
+    if a.x64:
+        jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+    from mujoco import mjx
+
+    from hqp_jax import controller, dynamics, ipm, sim
+    from hqp_jax import qp as qpmod
+    from hqp_jax import robot as robot_mod
+
+    robot = robot_mod.load()
+    mx = dynamics.put_model(robot)
+    B = a.batch
+    inputs = sim.random_inputs(robot, B, seed=0, qpos_noise=0.3)
+    rng = np.random.default_rng(1)
+    dtype = inputs.qpos0.dtype
+    qvel = jnp.asarray(rng.normal(0, 0.3, (B, robot.nv)), dtype)
+    dev = jax.devices()[0]
+    out = dict(device=str(dev.device_kind), platform=dev.platform, jax=jax.__version__,
+               host=platform.node(), batch=B, dtype=str(dtype), repeats=a.repeats,
+               components={})
+    print(f"[profile] {dev.device_kind} ({dev.platform}), batch {B}, {dtype}", file=sys.stderr)
+
+    def timeit(name, fn, *args, prepare=None):
+        """Compile ``fn`` for ``args`` (timed separately), optionally replace the arguments by
+        ``prepare(compiled, args)``, then time the compiled call."""
+        t0 = time.perf_counter()
+        compiled = jax.jit(fn).lower(*args).compile()
+        t_compile = time.perf_counter() - t0
+        if prepare is not None:
+            args = prepare(compiled, args)
+        jax.block_until_ready(compiled(*args))
+        ts = []
+        for _ in range(a.repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled(*args))
+            ts.append(time.perf_counter() - t0)
+        med = float(np.median(ts))
+        rec = dict(median_us=med * 1e6, min_us=float(np.min(ts)) * 1e6, compile_s=t_compile,
+                   ns_per_env=med * 1e9 / B)
+        out["components"][name] = rec
+        print(f"{name:>26}: {med * 1e6:10.1f} µs/call  {rec['ns_per_env']:9.1f} ns/env  "
+              f"(compile {t_compile:.1f} s)", flush=True)
+        return compiled(*args)
+
+    d0 = mjx.make_data(mx)
+
+    def physics(q, v):
+        d = mjx.step(mx, d0.replace(qpos=q, qvel=v))
+        return d.qpos, d.qvel
+
+    timeit("physics", jax.vmap(physics), inputs.qpos0, qvel)
+    terms_fn = dynamics.make_mjx_terms(robot, mx)
+    terms = timeit("terms", jax.vmap(terms_fn), inputs.qpos0, qvel)
+
+    base = controller.paper_controller(robot)
+    params = jax.vmap(lambda t: base.default_params(t))(terms)
+    # Targets off the current pose (a tracking error, so the torque box can be active).
+    off = jnp.asarray(rng.normal(0, 0.05, (B, 3)), dtype)
+    targets = list(params.targets)
+    targets[0] = tuple(t._replace(pos=t.pos + off) for t in targets[0])
+    params = params._replace(targets=tuple(targets))
+    timeit("rows", jax.vmap(base.rows), terms, params)
+
+    for variant in [v for v in a.variants.split(",") if v]:
+        formulation, kw = config_of(variant)
+        ctrl = controller.paper_controller(robot, formulation, **kw)
+        state = jax.vmap(lambda _, c=ctrl: c.init_state())(jnp.arange(B))
+
+        def step(t, p, s, ctrl=ctrl):
+            tau, info, s2 = ctrl.control(t, p, s)
+            fast = jnp.stack([li.fast for li in info.levels]) if info.levels else jnp.zeros(0)
+            return tau, fast, s2
+
+        def cold_step(compiled, args):  # the timed call is warm-started from a cold step
+            t, p, s = args
+            return t, p, compiled(t, p, s)[2]
+
+        _, fast, _ = timeit(f"cascade[{variant}]", jax.vmap(step, axis_name=sim.BATCH_AXIS),
+                            terms, params, state, prepare=cold_step)
+        if fast.size:
+            out["components"][f"cascade[{variant}]"]["fast_fraction"] = float(jnp.mean(fast))
+
+    if not a.no_kernels:
+        for n in (15, 30):
+            X = jnp.asarray(rng.normal(size=(B, n, n)), dtype)
+            S = X @ jnp.swapaxes(X, 1, 2) + n * jnp.eye(n, dtype=dtype)
+            b = jnp.asarray(rng.normal(size=(B, n)), dtype)
+            timeit(f"eigh {n}x{n}", jax.vmap(jnp.linalg.eigh), S)
+            timeit(f"cholesky {n}x{n}", jax.vmap(jnp.linalg.cholesky), S)
+            L = jax.vmap(jnp.linalg.cholesky)(S)
+            timeit(f"cho_solve {n}x{n}", jax.vmap(
+                lambda L, b: jax.scipy.linalg.cho_solve((L, True), b)), L, b)
+            timeit(f"lu_solve {n}x{n}", jax.vmap(jnp.linalg.solve), S, b)
+            timeit(f"matvec {n}x{n}", jax.vmap(jnp.dot), S, b)
+        # One level-1 rhqp QP: 15 variables, torque box + acceleration rows (30).
+        n, m = 15, 30
+        A = jnp.asarray(rng.normal(size=(B, m, n)), dtype)
+        X = jnp.asarray(rng.normal(size=(B, 12, n)), dtype)
+        P = X.transpose(0, 2, 1) @ X + 1e-3 * jnp.eye(n, dtype=dtype)
+        q = jnp.asarray(rng.normal(size=(B, n)), dtype)
+        lo = -jnp.ones((B, m), dtype)
+        problem = qpmod.QP(P=P, q=q, A=A, l=lo, u=-lo)
+        for it in (50, 20):
+            s = ipm.IPMSettings(iters=it)
+            timeit(f"ipm level QP ({it} it.)",
+                   jax.vmap(lambda pr, s=s: ipm.solve(pr, s).x), problem)
+        timeit("admm level QP (default)",
+               jax.vmap(lambda pr: qpmod.solve(pr, qpmod.ADMMSettings()).x), problem)
+
+    if a.json:
+        pathlib.Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        with open(a.json, "w") as f:
+            json.dump(out, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

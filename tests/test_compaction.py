@@ -1,0 +1,112 @@
+"""The compacted interior-point fallback (``CascadeConfig(batch_axis=...)``), float64.
+
+Oracle: the same cascade without compaction (the fast path's ``lax.cond``, a select under
+vmap). Compaction only changes *which lanes run* the interior point, never what a lane
+computes; the interior point vmapped over a different number of lanes may round differently
+(XLA vectorizes by shape), so torques and gradients must agree to the solver's accuracy
+(asserted at 1e-9 relative; measured 8e-11 with one env per round, bitwise with all envs in one
+round), statuses and fast-path flags exactly.
+"""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from hqp_jax import cascade, controller, dynamics, robot, sim
+
+ROBOT = robot.load()
+B = 12
+
+
+def hard_batch(seed=0):
+    """B states of the working region with 2 cm level-1 targets, kp = 1000 and torque limits at
+    30 % on a random third of the joints: in a cold start many envs' empty active set fails."""
+    rng = np.random.default_rng(seed)
+    m = ROBOT.model
+    d = mujoco.MjData(m)
+    out = []
+    for _ in range(B):
+        d.qpos[:] = np.clip(ROBOT.home + rng.normal(scale=0.3, size=m.nq), m.jnt_range[:, 0],
+                            m.jnt_range[:, 1])
+        d.qvel[:] = rng.normal(scale=0.3, size=m.nv)
+        out.append(jax.tree.map(np.copy, dynamics.mujoco_terms(ROBOT, d)))
+    terms = jax.tree.map(lambda *a: jnp.asarray(np.stack(a)), *out)
+    base = controller.paper_controller(ROBOT)
+    params = jax.vmap(lambda t: base.default_params(t, kp=1000.0))(terms)
+    off = jnp.asarray(rng.normal(scale=0.02, size=(B, 3)))
+    level1 = tuple(t._replace(pos=t.pos + off) for t in params.targets[0])
+    scale = jnp.asarray(np.where(rng.uniform(size=(B, ROBOT.nv)) < 1 / 3, 0.3, 1.0))
+    bounds = params.bounds._replace(tau_min=params.bounds.tau_min * scale,
+                                    tau_max=params.bounds.tau_max * scale)
+    return terms, params._replace(targets=(level1,) + params.targets[1:], bounds=bounds)
+
+
+TERMS, PARAMS = hard_batch()
+
+
+def batched_control(ctrl):
+    return jax.jit(jax.vmap(ctrl.control, axis_name=sim.BATCH_AXIS))
+
+
+def two_steps(ctrl):
+    """Cold step (zero warm start: many certificates fail) then a warm step from its state."""
+    f = batched_control(ctrl)
+    state = jax.vmap(lambda _: ctrl.init_state())(jnp.arange(B))
+    tau1, info1, state = f(TERMS, PARAMS, state)
+    tau2, info2, _ = f(TERMS, PARAMS, state)
+    return (tau1, info1), (tau2, info2)
+
+
+@pytest.fixture(scope="module")
+def plain():
+    return two_steps(controller.paper_controller(ROBOT))
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("capacity", [1 / B, 1.0])
+def test_compacted_equals_plain(plain, capacity):
+    ctrl = controller.paper_controller(ROBOT, batch_axis=sim.BATCH_AXIS,
+                                       fallback_capacity=capacity)
+    for (tau_p, info_p), (tau_c, info_c) in zip(plain, two_steps(ctrl), strict=True):
+        rel = np.max(np.abs(np.asarray(tau_c - tau_p))) / np.max(np.abs(np.asarray(tau_p)))
+        assert rel <= 1e-9, rel
+        np.testing.assert_array_equal(np.asarray(info_c.status), np.asarray(info_p.status))
+        for lc, lp in zip(info_c.levels, info_p.levels, strict=True):
+            np.testing.assert_array_equal(np.asarray(lc.fast), np.asarray(lp.fast))
+    # The premise: the cold step needs the interior point in several envs (several rounds at
+    # capacity 1/B, i.e. one env per round) and the warm step mostly not.
+    (_, cold), (_, warm) = plain
+    n_slow = int(np.sum(~np.asarray(cold.levels[0].fast)))
+    assert n_slow >= 2, n_slow
+    assert np.mean(np.asarray(warm.levels[0].fast)) > 0.5
+
+
+@pytest.mark.timeout(300)
+def test_compacted_gradient_equals_plain():
+    """Reverse mode through a cold step (where the interior point ran for some envs)."""
+    grads = []
+    for kw in ({}, dict(batch_axis=sim.BATCH_AXIS, fallback_capacity=0.25)):
+        ctrl = controller.paper_controller(ROBOT, **kw)
+        state = jax.vmap(lambda _: ctrl.init_state())(jnp.arange(B))
+
+        def loss(kp, ctrl=ctrl, state=state):
+            g1 = tuple(g._replace(kp=kp) for g in PARAMS.gains[0])
+            p = PARAMS._replace(gains=(g1,) + PARAMS.gains[1:])
+            tau, _, _ = jax.vmap(ctrl.control, axis_name=sim.BATCH_AXIS)(TERMS, p, state)
+            return jnp.sum(tau**2)
+
+        grads.append(np.asarray(jax.jit(jax.grad(loss))(jnp.full(B, 1000.0))))
+    assert np.all(np.isfinite(grads[0]))
+    rel = np.max(np.abs(grads[1] - grads[0])) / np.max(np.abs(grads[0]))
+    assert rel <= 1e-9, rel
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="fallback_capacity"):
+        cascade.CascadeConfig(fallback_capacity=0.0)
+    with pytest.raises(ValueError, match="fallback_capacity"):
+        cascade.CascadeConfig(fallback_capacity=1.5)
+    with pytest.raises(TypeError, match="batch_axis"):
+        cascade.CascadeConfig(batch_axis=3)
