@@ -224,7 +224,8 @@ class _Layout(NamedTuple):
     tau: object  # x -> applied torque (nv,)
 
 
-def _layout(config: CascadeConfig, terms: Terms, bounds: Bounds, Minv: jax.Array) -> _Layout:
+def _layout(config: CascadeConfig, terms: Terms, bounds: Bounds, L: jax.Array,
+            Minv: jax.Array) -> _Layout:
     n = terms.M.shape[0]
     h, M = terms.h, terms.M
     eye = jnp.eye(n, dtype=M.dtype)
@@ -239,7 +240,6 @@ def _layout(config: CascadeConfig, terms: Terms, bounds: Bounds, Minv: jax.Array
         if config.rhqp_coordinates == "torque":
             T, MinvT = eye, Minv
         elif config.rhqp_coordinates == "cholesky":
-            L = jnp.linalg.cholesky(M)
             T = L
             MinvT = jax.scipy.linalg.solve_triangular(L.T, eye, lower=False)
         else:
@@ -526,23 +526,30 @@ def solve(
     safe_terms = safe_terms._replace(M=0.5 * (safe_terms.M + safe_terms.M.T))
     # Every formulation factors M (M⁻¹, the Cholesky coordinates): a finite M that is not
     # positive definite (a corrupted model or state) is rejected like non-finite input.
-    pd = jnp.all(jnp.isfinite(jnp.linalg.cholesky(safe_terms.M)))
+    # This is the step's only factorization of M (M = L Lᵀ): M⁻¹, the Cholesky coordinates
+    # and the returned q̈ all reuse it.
+    L = jnp.linalg.cholesky(safe_terms.M)
+    pd = jnp.all(jnp.isfinite(L))
     ok = finite & ordered & pd
     # A rejected M may be singular: keep the solve well defined, the result is discarded.
-    M = jnp.where(ok, safe_terms.M, jnp.eye(nv, dtype=terms.M.dtype))
+    eye = jnp.eye(nv, dtype=terms.M.dtype)
+    M = jnp.where(ok, safe_terms.M, eye)
+    L = jnp.where(ok, L, eye)
     safe_terms = safe_terms._replace(M=M)
+    Minv = jax.scipy.linalg.cho_solve((L, True), eye)
+    Minv = 0.5 * (Minv + Minv.T)
     if config.formulation == "osf":
-        tau_c, info_levels, new_state = _osf(safe_terms, safe_levels), (), state
+        tau_c, info_levels, new_state = _osf(safe_terms, safe_levels, Minv), (), state
     else:
         tau_c, info_levels, new_state = _hierarchy(
-            config, safe_terms, safe_levels, safe_bounds, state
+            config, safe_terms, safe_levels, safe_bounds, state, L, Minv
         )
     fallback = fallback_torque(config, terms, bounds)
     lo = jnp.minimum(safe_bounds.tau_min, safe_bounds.tau_max)
     tau_clip = jnp.clip(tau_c, lo, safe_bounds.tau_max)
     clip = jnp.max(jnp.abs(tau_clip - tau_c))
     tau = jnp.where(ok, tau_clip, fallback)
-    qdd = jnp.linalg.solve(M, tau - safe_terms.h)
+    qdd = jax.scipy.linalg.cho_solve((L, True), tau - safe_terms.h)
     status = jnp.where(clip > config.clip_tol, CLIPPED, OK)
     for li in info_levels:
         status |= jnp.where(li.status == qpsolve.SOLVED, OK, QP_NOT_SOLVED)
@@ -565,12 +572,10 @@ def solve(
     return tau, info, new_state
 
 
-def _hierarchy(config, terms, levels, bounds, state):
-    n = terms.M.shape[0]
-    cho = jax.scipy.linalg.cho_factor(terms.M)
-    Minv = jax.scipy.linalg.cho_solve(cho, jnp.eye(n, dtype=terms.M.dtype))
-    Minv = 0.5 * (Minv + Minv.T)
-    lay = _layout(config, terms, bounds, Minv)
+def _hierarchy(config, terms, levels, bounds, state, L, Minv):
+    """The task levels and the regularization; ``L`` the lower Cholesky factor of M, ``Minv``
+    its inverse."""
+    lay = _layout(config, terms, bounds, L, Minv)
     x = jnp.zeros(lay.n_x, terms.M.dtype)
     pins = []  # rows kept by lower levels (normalized later)
     infos, xs, ys = [], [], []
@@ -650,7 +655,7 @@ def _pinv_psd(S: jax.Array, tol: float = 1e-12) -> jax.Array:
     return (V * inv) @ V.T
 
 
-def _osf(terms: Terms, levels: Sequence[TaskRows]) -> jax.Array:
+def _osf(terms: Terms, levels: Sequence[TaskRows], Minv: jax.Array) -> jax.Array:
     """Operational-space formulation with recursive dynamically consistent projection.
 
     ``q̈ = Σ_k M⁻¹ Ã_kᵀ Λ̃_k (b_k − A_k q̈_{k−1})`` with ``Ã_k = A_k N_{k−1}``,
@@ -660,8 +665,6 @@ def _osf(terms: Terms, levels: Sequence[TaskRows]) -> jax.Array:
     Returns the applied torque ``M q̈ + h``.
     """
     n = terms.M.shape[0]
-    cho = jax.scipy.linalg.cho_factor(terms.M)
-    Minv = jax.scipy.linalg.cho_solve(cho, jnp.eye(n, dtype=terms.M.dtype))
     N = jnp.eye(n, dtype=terms.M.dtype)
     qdd = jnp.zeros(n, terms.M.dtype)
     for r in levels:
