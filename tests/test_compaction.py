@@ -103,6 +103,23 @@ def test_compacted_gradient_equals_plain():
     assert rel <= 1e-9, rel
 
 
+@pytest.mark.timeout(300)
+def test_bad_env_does_not_change_others():
+    """A non-finite env (fallback torque, certificate fails) shares an interior-point round with
+    the other failed envs: their torques must be those of the batch without it (1e-9)."""
+    ctrl = controller.paper_controller(ROBOT, batch_axis=sim.BATCH_AXIS, fallback_capacity=0.5)
+    f = batched_control(ctrl)
+    state = jax.vmap(lambda _: ctrl.init_state())(jnp.arange(B))
+    tau, info, _ = f(TERMS, PARAMS, state)
+    bad = TERMS._replace(M=TERMS.M.at[0].set(jnp.nan), h=TERMS.h.at[0].set(jnp.inf))
+    tau_b, info_b, _ = f(bad, PARAMS, state)
+    assert int(info_b.status[0]) & cascade.NON_FINITE_INPUT
+    assert np.all(np.isfinite(np.asarray(tau_b)))
+    rel = np.max(np.abs(np.asarray(tau_b[1:] - tau[1:]))) / np.max(np.abs(np.asarray(tau[1:])))
+    assert rel <= 1e-9, rel
+    np.testing.assert_array_equal(np.asarray(info_b.status[1:]), np.asarray(info.status[1:]))
+
+
 def test_config_validation():
     with pytest.raises(ValueError, match="fallback_capacity"):
         cascade.CascadeConfig(fallback_capacity=0.0)
