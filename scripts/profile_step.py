@@ -15,7 +15,7 @@ and timed as the median of ``--repeats`` calls after a warm-up call:
   ``hqp:`` prefix; each controls the same states twice (a cold step, then timed: the step
   warm-started from the cold step's state, as in a rollout);
 * kernels at the level-QP sizes: ``eigh``, ``cholesky``, ``cho_solve``, ``lu_solve`` of
-  15×15 and 30×30 matrices, and one level-1 QP (15 vars, 30 rows) by the interior point.
+  15×15 and 45×45 (the fast path's KKT) matrices, and one level-1 QP (15 vars, 30 rows) by the interior point.
 
 Per component: µs per batched call and ns per env. A step of the controlled rollout costs about
 ``terms + rows + cascade + physics``. ``--json PATH`` writes everything.
@@ -165,7 +165,7 @@ def main(argv=None) -> int:
             out["components"][f"cascade[{variant}]"]["fast_fraction"] = float(jnp.mean(fast))
 
     if not a.no_kernels:
-        for n in (15, 30):
+        for n in (15, 45):  # level-QP Hessians, the fast path's KKT matrices (n + m)
             X = jnp.asarray(rng.normal(size=(B, n, n)), dtype)
             S = X @ jnp.swapaxes(X, 1, 2) + n * jnp.eye(n, dtype=dtype)
             b = jnp.asarray(rng.normal(size=(B, n)), dtype)
