@@ -1,10 +1,83 @@
-"""Test configuration: float64 and strict dtype promotion for every test (never at import)."""
+"""Test configuration: float64 and strict dtype promotion for every test (never at import).
+
+Also, for the suite's wall time on a 2-core CPU (CI):
+
+* a persistent JAX compilation cache in a per-session temporary folder (``JAX_*`` variables,
+  so the subprocesses the tests start share it too): a computation compiled again — the same
+  cascade jitted by another test, a script run twice — is loaded instead of recompiled
+  (XLA:CPU compiles of one cascade step take ~5 s, of a differentiated rollout ~1 min). It
+  starts empty every session; a folder already set in ``JAX_COMPILATION_CACHE_DIR`` is used
+  as it is.
+* the background jobs of ``tests/background.py``: the subprocess work of the tests marked
+  ``@pytest.mark.background(name)`` starts when collection ends and runs beside the
+  in-process tests; those tests run last and check the jobs' results.
+"""
 
 import os
+import pathlib
+import shutil
+import tempfile
+
+import pytest
 
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+_OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ
+if _OWN_CACHE:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="hqp_jax_test_cache_")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
+import background  # noqa: E402
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "standard")
+
+_BG_DIR = tempfile.mkdtemp(prefix="hqp_jax_test_background_")
+
+
+def pytest_configure(config):
+    config.addinivalue_line(
+        "markers", "background(name): the test checks the background job `name` "
+        "(tests/background.py); it runs at the end of the session")
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_collection_modifyitems(session, config, items):
+    # After deselection and pytest's own fixture-scope ordering: the tests that wait for a
+    # background job go last (stable order), so the jobs overlap the in-process tests.
+    waiting = [it for it in items if it.get_closest_marker("background")]
+    if waiting:
+        rest = [it for it in items if not it.get_closest_marker("background")]
+        items[:] = rest + waiting
+
+
+def pytest_collection_finish(session):
+    names = []
+    for it in session.items:
+        m = it.get_closest_marker("background")
+        if m is not None and m.args[0] not in names:
+            names.append(m.args[0])
+    if names and not session.config.option.collectonly:
+        background.start(names, pathlib.Path(_BG_DIR))
+
+
+def pytest_terminal_summary(terminalreporter):
+    if background.WALL:
+        t_first = min(t0 for t0, _ in background.WALL.values())
+        terminalreporter.write_sep("=", "background jobs (wall time; start after the first)")
+        for name, (t0, t1) in background.WALL.items():
+            terminalreporter.write_line(f"{t1 - t0:8.2f}s  {name}  (+{t0 - t_first:.0f} s)")
+
+
+def pytest_sessionfinish(session, exitstatus):
+    background.stop()
+    shutil.rmtree(_BG_DIR, ignore_errors=True)
+    if _OWN_CACHE:
+        shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
+
+
+@pytest.fixture
+def background_result(request):
+    """The result of the background job named by the test's ``background`` marker."""
+    return background.result(request.node.get_closest_marker("background").args[0])

@@ -4,6 +4,11 @@ Oracles: the formulations against each other (rhqp vs hqp vs osf), an exact acti
 solver (daqp) for the lexicographic slacks, and central finite differences for gradients.
 """
 
+import json
+import pathlib
+import sys
+
+import background
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -354,21 +359,22 @@ def test_config_validation():
         controller.Controller(ROBOT, ())
 
 
-@pytest.mark.timeout(300)
-def test_float32_matches_float64():
+@background.job("f32_accuracy")
+def _f32_accuracy_run(folder):
+    script = pathlib.Path(__file__).with_name("f32_accuracy.py")
+    return background.run([sys.executable, str(script)], capture_output=True, text=True,
+                          timeout=280)
+
+
+@pytest.mark.background("f32_accuracy")
+@pytest.mark.timeout(900)
+def test_float32_matches_float64(background_result):
     """The float32 cascade (the GPU setting) on 20 random states with level-1 targets 2 cm off:
     torque within 1e-4 relative of float64 (measured 5e-6), the same null-space dimension at
     every level and status OK (the rank and active-set thresholds scale with the dtype's ε;
     float64-sized ones once made float32 lose level 2's freedom: 8 % median torque error).
-    Run in a subprocess: the test session has x64 on."""
-    import json
-    import pathlib
-    import subprocess
-    import sys
-
-    script = pathlib.Path(__file__).with_name("f32_accuracy.py")
-    res = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
-                         timeout=280)
+    Run in a subprocess (the test session has x64 on), a background job."""
+    res = background_result
     assert res.returncode == 0, res.stderr[-2000:]
     out = json.loads(res.stdout.strip().splitlines()[-1])
     assert out["max_rel_err"] <= 1e-4, out

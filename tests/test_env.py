@@ -3,8 +3,8 @@
 One env is compiled once for the jit / vmap / torque-limit tests (float64, 4 envs, 5 substeps,
 3-step episodes so an auto-reset happens inside a 4-step rollout, stiffness actions on, torque
 limits halved so that random actions drive joints to their limits). PPO runs in a subprocess
-(float32, the CI smoke preset); the resume logic is tested directly with a stand-in trainer,
-and the real kill-and-resume under ``-m slow``.
+(float32, the CI smoke preset; a background job, tests/background.py); the resume logic is
+tested directly with a stand-in trainer, and the real kill-and-resume under ``-m slow``.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ import subprocess
 import sys
 import time
 
+import background
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -211,13 +212,28 @@ def _train_cmd(out, *extra):
     return [sys.executable, str(TRAIN), "--preset", "smoke", "--out", str(out), *extra]
 
 
-@needs_brax
-@pytest.mark.timeout(420)
-def test_ppo_smoke_end_to_end(tmp_path):
-    """The CI smoke preset: Brax's PPO on the HQP env, three chunks of two iterations."""
-    out = tmp_path / "smoke"
-    res = subprocess.run(_train_cmd(out), capture_output=True, text=True, timeout=400,
+@background.job("ppo_smoke")
+def _ppo_smoke_runs(folder):
+    """The smoke run, then a rerun of the finished run (in the background; see the test)."""
+    if not HAS_BRAX:
+        return None
+    out = folder / "smoke"
+    res = background.run(_train_cmd(out), capture_output=True, text=True, timeout=400,
                          env=_subprocess_env(), cwd=ROOT)
+    if res.returncode != 0:
+        return out, res, None
+    res2 = background.run(_train_cmd(out), capture_output=True, text=True, timeout=200,
+                          env=_subprocess_env(), cwd=ROOT)
+    return out, res, res2
+
+
+@needs_brax
+@pytest.mark.background("ppo_smoke")
+@pytest.mark.timeout(660)
+def test_ppo_smoke_end_to_end(background_result):
+    """The CI smoke preset: Brax's PPO on the HQP env, three chunks of two iterations; a rerun
+    of the finished run only rewrites the outputs."""
+    out, res, res2 = background_result
     assert res.returncode == 0, res.stderr[-4000:]
     s = json.loads((out / "summary.json").read_text())
     assert s["chunks"] == 3 and s["env_steps"] == 3 * 2 * 64
@@ -234,8 +250,6 @@ def test_ppo_smoke_end_to_end(tmp_path):
     assert all(np.all(np.isfinite(x)) for x in leaves if x.dtype.kind == "f")
     assert "chunk 3/3" in res.stderr
     # A rerun of a finished run only rewrites the outputs.
-    res2 = subprocess.run(_train_cmd(out), capture_output=True, text=True, timeout=200,
-                          env=_subprocess_env(), cwd=ROOT)
     assert res2.returncode == 0 and "already done" in res2.stderr, res2.stderr[-2000:]
 
 

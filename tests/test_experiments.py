@@ -1,21 +1,28 @@
 """The paper's five experiments, shortened (half length), through scripts/paper_experiments.py.
 
-Each figure is asserted against the property the paper claims (tolerances stated inline).
+Each figure is asserted against the property the paper claims (tolerances stated inline). The
+script runs as a background job (tests/background.py) beside the in-process tests.
 """
 
 import json
-import subprocess
 import sys
 
+import background
 import pytest
+
+pytestmark = pytest.mark.background("paper_experiments")
+
+
+@background.job("paper_experiments")
+def _run_experiments(out):
+    cmd = [sys.executable, "scripts/paper_experiments.py", "--out", str(out),
+           "--steps-scale", "0.5"]
+    return out, background.run(cmd, capture_output=True, text=True, timeout=1100)
 
 
 @pytest.fixture(scope="module")
-def summary(tmp_path_factory):
-    out = tmp_path_factory.mktemp("paper")
-    cmd = [sys.executable, "scripts/paper_experiments.py", "--out", str(out),
-           "--steps-scale", "0.5"]
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=1100)
+def summary():
+    out, res = background.result("paper_experiments")
     assert res.returncode == 0, res.stderr[-3000:]
     figures = ("fig4_tracking_errors.png", "fig5_error_norms.png", "fig8_wrist_pitch_torque.png",
                "gravity.png", "compliance.png", "nullspace.png")

@@ -3,7 +3,8 @@ and resume (the merged result of an interrupted run equals an uninterrupted one'
 
 The osf configuration only (no QP: the cheapest compile) and a persistent compilation cache
 shared by the runs keep the four subprocesses within a minute on the 2-core CPU; the QP
-configurations are fuzzed by tests/test_reliability.py and by the long run itself.
+configurations are fuzzed by tests/test_reliability.py and by the long run itself. The runs are a
+background job (tests/background.py).
 """
 
 import json
@@ -14,6 +15,7 @@ import subprocess
 import sys
 import time
 
+import background
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -38,13 +40,14 @@ def _chunk_results(out):
     return [json.loads(p.read_text())["results"] for p in sorted(out.glob("chunk_*.json"))]
 
 
-@pytest.mark.timeout(240)
-def test_fuzz_script_summary_kill_resume_and_replay(tmp_path):
+@background.job("fuzz_script")
+def _fuzz_script_runs(tmp_path):
+    """The whole check (runs and assertions; plain Python) as a background job."""
     env = _env(tmp_path)
     full, resumed = tmp_path / "full", tmp_path / "resumed"
 
     # 1. Uninterrupted run: summary.json and an exit status that says whether anything failed.
-    res = subprocess.run(_cmd(full), env=env, cwd=ROOT, capture_output=True, text=True,
+    res = background.run(_cmd(full), env=env, cwd=ROOT, capture_output=True, text=True,
                          timeout=200)
     assert res.returncode in (0, 1), res.stderr
     s = json.loads((full / "summary.json").read_text())
@@ -62,7 +65,7 @@ def test_fuzz_script_summary_kill_resume_and_replay(tmp_path):
 
     # 2. Interrupted run, killed (SIGKILL) after its first chunk file appears; it sleeps after
     # every chunk so that the kill lands before the second one.
-    proc = subprocess.Popen(_cmd(resumed, "--sleep-after-chunk", "30"), env=env, cwd=ROOT,
+    proc = background.popen(_cmd(resumed, "--sleep-after-chunk", "30"), env=env, cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.time() + 150
@@ -79,7 +82,7 @@ def test_fuzz_script_summary_kill_resume_and_replay(tmp_path):
 
     # 3. Rerun: finished chunks are kept (not recomputed), the rest computed, and the merged
     # result equals the uninterrupted run's, chunk by chunk.
-    res2 = subprocess.run(_cmd(resumed), env=env, cwd=ROOT, capture_output=True, text=True,
+    res2 = background.run(_cmd(resumed), env=env, cwd=ROOT, capture_output=True, text=True,
                           timeout=200)
     assert f"{len(done)} of 3 chunks already done" in res2.stderr, res2.stderr
     assert (resumed / done[0]).read_text() == first
@@ -90,7 +93,7 @@ def test_fuzz_script_summary_kill_resume_and_replay(tmp_path):
     assert res2.returncode == res.returncode
 
     # 4. Another definition in the same folder is refused.
-    res3 = subprocess.run(_cmd(resumed, "--kinds", "declared"), env=env, cwd=ROOT,
+    res3 = background.run(_cmd(resumed, "--kinds", "declared"), env=env, cwd=ROOT,
                           capture_output=True, text=True, timeout=60)
     assert res3.returncode == 2 and "another definition" in res3.stderr
 
@@ -99,7 +102,7 @@ def test_fuzz_script_summary_kill_resume_and_replay(tmp_path):
     fails = [f for fl in r["failures"].values() for f in fl]
     target = fails[0] if fails else None
     idx = target["case"] if target else 0
-    rep = subprocess.run(_cmd(tmp_path / "unused", "--replay", str(idx)), env=env, cwd=ROOT,
+    rep = background.run(_cmd(tmp_path / "unused", "--replay", str(idx)), env=env, cwd=ROOT,
                          capture_output=True, text=True, timeout=120)
     out = json.loads(rep.stdout[rep.stdout.index("{\n"):])  # mjx may print a line first
     assert out["case"] == idx and out["config"] == "osf"
@@ -110,3 +113,10 @@ def test_fuzz_script_summary_kill_resume_and_replay(tmp_path):
         assert out["status"] == target["status"] and out["kind"] == target["kind"]
     else:
         assert rep.returncode == 0 and out["kind"] in r["kinds"]
+
+
+@pytest.mark.background("fuzz_script")
+@pytest.mark.timeout(900)
+def test_fuzz_script_summary_kill_resume_and_replay(background_result):
+    """Summary and exit status, kill after the first chunk and resume to the uninterrupted
+    run's result, refusal of another definition, replay of one case (the job above)."""

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 
+import background
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -175,20 +176,18 @@ def _sweep_cmd(out, *extra):
     ]
 
 
-@pytest.mark.timeout(400)
-def test_gain_sweep_kill_and_resume(tmp_path):
-    """Kill the sweep after its first chunk file appears, rerun, compare with an
-    uninterrupted run: identical table (same text, every value). A persistent compilation
-    cache shared by the three runs keeps the recompiles cheap."""
+@background.job("gain_sweep")
+def _gain_sweep_runs(tmp_path):
+    """The whole check (runs and assertions; plain Python) as a background job."""
     env = dict(os.environ)
     env["JAX_COMPILATION_CACHE_DIR"] = str(tmp_path / "jax_cache")
     env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
     env["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
     full, resumed = tmp_path / "full", tmp_path / "resumed"
-    subprocess.run(_sweep_cmd(full), env=env, check=True, cwd=ROOT, capture_output=True,
+    background.run(_sweep_cmd(full), env=env, check=True, cwd=ROOT, capture_output=True,
                    timeout=300)
     # Interrupted run: sleeps after every chunk so the kill lands between chunks.
-    proc = subprocess.Popen(_sweep_cmd(resumed, "--sleep-after-chunk", "30"), env=env, cwd=ROOT,
+    proc = background.popen(_sweep_cmd(resumed, "--sleep-after-chunk", "30"), env=env, cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.time() + 200
@@ -201,7 +200,7 @@ def test_gain_sweep_kill_and_resume(tmp_path):
         proc.wait()
     done = sorted(p.name for p in resumed.glob("chunk_*.csv"))
     assert 1 <= len(done) < 3 and not (resumed / "results.csv").exists()
-    res = subprocess.run(_sweep_cmd(resumed), env=env, check=True, cwd=ROOT,
+    res = background.run(_sweep_cmd(resumed), env=env, check=True, cwd=ROOT,
                          capture_output=True, text=True, timeout=300)
     assert f"{len(done)} of 3 chunks already done" in res.stderr
     a = (full / "results.csv").read_text()
@@ -209,3 +208,11 @@ def test_gain_sweep_kill_and_resume(tmp_path):
     assert a == b
     assert len(a.strip().splitlines()) == 1 + 6
     assert (full / "heatmap_kp_kv.png").exists()
+
+
+@pytest.mark.background("gain_sweep")
+@pytest.mark.timeout(900)
+def test_gain_sweep_kill_and_resume(background_result):
+    """Kill the sweep after its first chunk file appears, rerun, compare with an
+    uninterrupted run: identical table (same text, every value). A persistent compilation
+    cache shared by the three runs keeps the recompiles cheap. (The job above.)"""

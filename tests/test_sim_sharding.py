@@ -6,15 +6,16 @@ fresh interpreter with ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` se
 imported. Controller: ``osf`` (closed form, the cheapest to compile — the property under test is
 the batch split over devices, not the solver). Oracle: the same batch on one device in chunks
 of the per-device size (bit-identical), and in one piece (rtol 1e-9: XLA:CPU's vectorized code
-depends on the batch shape, so round-off differs in the last bits).
+depends on the batch shape, so round-off differs in the last bits). The subprocess is a
+background job (tests/background.py).
 """
 
 import os
 import pathlib
-import subprocess
 import sys
 import textwrap
 
+import background
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -68,14 +69,20 @@ SCRIPT = textwrap.dedent(
 )
 
 
-@pytest.mark.timeout(400)
-def test_two_device_sharding_matches_single_device():
+@background.job("sharding")
+def _sharding_run(folder):
     env = dict(os.environ)
     env["XLA_FLAGS"] = (
         env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
     ).strip()
     env["JAX_PLATFORMS"] = "cpu"
-    res = subprocess.run([sys.executable, "-c", SCRIPT], env=env, cwd=ROOT, capture_output=True,
-                         text=True, timeout=380)
+    return background.run([sys.executable, "-c", SCRIPT], env=env, cwd=ROOT,
+                          capture_output=True, text=True, timeout=380)
+
+
+@pytest.mark.background("sharding")
+@pytest.mark.timeout(900)
+def test_two_device_sharding_matches_single_device(background_result):
+    res = background_result
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     assert "SHARDING_OK" in res.stdout

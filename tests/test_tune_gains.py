@@ -1,16 +1,20 @@
-"""scripts/tune_gains.py end to end on the CPU (tiny settings, the osf formulation so that the
-three runs compile in seconds — the cascade's gradients are tested in tests/test_tuning.py):
+"""scripts/tune_gains.py end to end on the CPU (tiny settings, the osf formulation, the cheapest
+to compile — the cascade's gradients are tested in tests/test_tuning.py):
 kill after the first iteration's checkpoint, resume, and get exactly what an uninterrupted run
-gets."""
+gets.
+
+The runs are a background job (tests/background.py). The interrupted run goes first: it pays
+the compiles and the resumed and uninterrupted runs load them from the session's compilation
+cache (tests/conftest.py)."""
 
 import json
-import os
 import pathlib
 import signal
 import subprocess
 import sys
 import time
 
+import background
 import numpy as np
 import pytest
 
@@ -23,15 +27,10 @@ def _cmd(out, *extra):
             "--formulation", "osf", *extra]
 
 
-@pytest.mark.timeout(900)
-def test_tune_gains_kill_resume_and_outputs(tmp_path):
-    env = dict(os.environ)
-    env["JAX_COMPILATION_CACHE_DIR"] = str(tmp_path / "jax_cache")
-    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
-    env["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+@background.job("tune_gains")
+def _kill_resume_and_full_runs(tmp_path):
     full, resumed = tmp_path / "full", tmp_path / "resumed"
-    subprocess.run(_cmd(full), env=env, check=True, cwd=ROOT, capture_output=True, timeout=400)
-    proc = subprocess.Popen(_cmd(resumed, "--sleep-after-iter", "60"), env=env, cwd=ROOT,
+    proc = background.popen(_cmd(resumed, "--sleep-after-iter", "60"), cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.time() + 300
@@ -43,8 +42,19 @@ def test_tune_gains_kill_resume_and_outputs(tmp_path):
         proc.send_signal(signal.SIGKILL)
         proc.wait()
     assert not (resumed / "summary.json").exists()
-    res = subprocess.run(_cmd(resumed), env=env, check=True, cwd=ROOT, capture_output=True,
-                         text=True, timeout=400)
+    res = background.run(_cmd(resumed), check=True, cwd=ROOT, capture_output=True, text=True,
+                         timeout=400)
+    background.run(_cmd(full), check=True, cwd=ROOT, capture_output=True, timeout=400)
+    # A rerun with another definition is refused instead of mixing results.
+    bad = background.run(_cmd(full, "--lr", "0.5"), cwd=ROOT, capture_output=True, text=True,
+                         timeout=120)
+    return full, resumed, res, bad
+
+
+@pytest.mark.background("tune_gains")
+@pytest.mark.timeout(1500)
+def test_tune_gains_kill_resume_and_outputs(background_result):
+    full, resumed, res, bad = background_result
     assert "resuming at iteration 1" in res.stderr
     a = json.loads((full / "summary.json").read_text())
     b = json.loads((resumed / "summary.json").read_text())
@@ -56,7 +66,4 @@ def test_tune_gains_kill_resume_and_outputs(tmp_path):
     assert np.isfinite(tuned["score_mm"]) and tuned["nonfinite_envs"] == 0
     assert (tuned["kp"], tuned["kv"], tuned["kvj"]) != (100.0, 5.0, 10.0)  # θ moved
     assert (full / "loss_curve.png").exists() and (full / "tuned_gains.json").exists()
-    # A rerun with another definition is refused instead of mixing results.
-    bad = subprocess.run(_cmd(full, "--lr", "0.5"), env=env, cwd=ROOT, capture_output=True,
-                         text=True, timeout=120)
     assert bad.returncode == 2 and "another config" in bad.stderr
