@@ -118,13 +118,19 @@ def test_more_iterations_reach_exact(corpus):
 
 @pytest.mark.timeout(120)
 def test_infeasible_and_unbounded_flagged():
-    """OSQP certificates (eps 1e-4) flag every infeasible / unbounded problem at 200 iters."""
+    """OSQP certificates (eps 1e-4) flag every infeasible / unbounded problem at 200 iters:
+    the first problem of each kind at its own shape, and all 20 padded to one common shape
+    (``qp_corpus.pad``: extra variables with P = 1 and free rows, which keep a problem exactly
+    as infeasible / unbounded; one compile instead of one per random shape)."""
     C = qp_corpus.make_corpus(20, seed=1, kinds=qp_corpus.INFEASIBLE_KINDS)
+    n = max(p["q"].shape[0] for p in C)
+    m = max(p["l"].shape[0] for p in C)
     f = jax.jit(lambda Q: qp.solve(Q, qp.ADMMSettings(iters=200)))
-    for p in C:
+    first = [next(p for p in C if p["kind"] == k) for k in qp_corpus.INFEASIBLE_KINDS]
+    for p in first + [qp_corpus.pad(p, n, m) for p in C]:
         sol = f(_qp(p))
         want = qp.PRIMAL_INFEASIBLE if p["kind"] == "infeasible" else qp.DUAL_INFEASIBLE
-        assert int(sol.status) == want, p["kind"]
+        assert int(sol.status) == want, (p["kind"], p["A"].shape)
         assert np.all(np.isfinite(np.asarray(sol.x)))
 
 
@@ -150,15 +156,19 @@ def test_non_finite_input():
     """NaN / inf inputs: status NON_FINITE, finite x (the warm start), finite gradients."""
     p = _small_problem()
     Q = _qp(p)
+    solve = jax.jit(qp.solve)
+    # One compiled gradient per mode, reused for every poisoned field (same shapes).
+    grads = {mode: jax.jit(jax.grad(lambda Q, S=qp.ADMMSettings(grad=mode):
+                                    jnp.sum(qp.solve(Q, S).x)))
+             for mode in ("unrolled", "implicit")}
     for field, val in (("q", np.nan), ("P", np.inf), ("A", np.nan), ("l", np.nan)):
         bad = Q._replace(**{field: getattr(Q, field).at[0].set(val)})
         warm = qp.QPState(jnp.ones(8), jnp.zeros(12), jnp.zeros(12))
-        sol = jax.jit(qp.solve)(bad, warm=warm)
+        sol = solve(bad, warm=warm)
         assert int(sol.status) == qp.NON_FINITE
         np.testing.assert_array_equal(np.asarray(sol.x), np.ones(8))
-        for mode in ("unrolled", "implicit"):
-            S = qp.ADMMSettings(grad=mode)
-            g = jax.grad(lambda Q, S=S: jnp.sum(qp.solve(Q, S).x))(bad)
+        for mode, grad in grads.items():
+            g = grad(bad)
             assert all(np.all(np.isfinite(np.asarray(v))) for v in g), (field, mode)
 
 
@@ -187,9 +197,10 @@ def test_warm_start_jit_vmap_float32():
     probs = [_small_problem(s) for s in range(4)]
     QB = qp.QP(*(jnp.stack([jnp.asarray(pp[k]) for pp in probs]) for k in FIELDS))
     solb = jax.jit(jax.vmap(qp.solve))(QB)
+    solve = jax.jit(qp.solve)  # the single-instance oracle, compiled once for the 4 problems
     for i, pp in enumerate(probs):
         np.testing.assert_allclose(
-            np.asarray(solb.x[i]), np.asarray(qp.solve(_qp(pp)).x), rtol=1e-8, atol=1e-8
+            np.asarray(solb.x[i]), np.asarray(solve(_qp(pp)).x), rtol=1e-8, atol=1e-8
         )
     # batched warm start
     solw = jax.jit(jax.vmap(qp.solve, in_axes=(0, None, 0)), static_argnums=1)(
