@@ -52,7 +52,7 @@ def _step_problem(config):
     def terms_at(q, qd):
         return dynamics.terms_from_mjx_data(ROBOT, MX, sim.smooth(MX, d0.replace(qpos=q, qvel=qd)))
 
-    p = ctrl.default_params(terms_at(q0, qd0))
+    p = ctrl.default_params(jax.jit(terms_at)(q0, qd0))  # jitted: one compile, not ~600 eager
     tg = p.targets
     tg = ((tg[0][0]._replace(pos=tg[0][0].pos + jnp.asarray([0.03, -0.02, 0.01])), tg[0][1]),
           (tg[1][0]._replace(q=tg[1][0].q + 0.3),), tg[2])
@@ -84,9 +84,15 @@ CONFIGS = {
 def _step_gradient(name):
     """(flat gradient, status, torque, bounds, fd pairs) of the 3-level step in one mode."""
     ctrl, x0, loss, p = _step_problem(CONFIGS[name])
-    (val, (tau, info)), g = jax.jit(jax.value_and_grad(loss, has_aux=True))(x0)
+    # Strongly typed leaves, as the perturbed points are: one compile serves them all.
+    x0 = jax.tree.map(lambda a: jnp.asarray(a, a.dtype), x0)
+    vg = jax.jit(jax.value_and_grad(loss, has_aux=True))
+    (val, (tau, info)), g = vg(x0)
     flat = np.concatenate([np.ravel(a) for a in jax.tree.leaves(g)])
-    f = jax.jit(lambda x: loss(x)[0])
+
+    def f(x):  # the loss value, from the same compiled program (a forward-only jit of the
+        return vg(x)[0][0]  # differentiated step would be one more ~10 s compile)
+
     rng = np.random.default_rng(0)
     fd = [_fd_check(f, x0, g, rng, eps=1e-6) for _ in range(2)]
     return flat, int(info.status), np.asarray(tau), np.asarray(p.bounds.tau_max), fd
@@ -124,6 +130,9 @@ def test_three_level_cascade_step_gradient_unrolled_ipm():
     _check_mode("ipm_unrolled")
 
 
+ROLLOUT_WEIGHTS = tuning.LossWeights(effort=1.0)
+
+
 @functools.lru_cache(maxsize=1)
 def _rollout_setup():
     ctrl = controller.paper_controller(ROBOT)
@@ -133,11 +142,14 @@ def _rollout_setup():
 
     def loss(x, bounds):
         e = tuning.with_log_gains(one, x["log_g"])._replace(body_mass=x["mass"], bounds=bounds)
-        return tuning.rollout_loss(ctrl, MX, e, steps, weights=tuning.LossWeights(effort=1.0))
+        return tuning.rollout_loss(ctrl, MX, e, steps, weights=ROLLOUT_WEIGHTS)
 
     x0 = dict(log_g=tuning.log_gains(100.0, 5.0, 10.0), mass=jnp.asarray(ROBOT.model.body_mass))
     vg = jax.jit(jax.value_and_grad(loss, has_aux=True))
-    f = jax.jit(lambda x, b: loss(x, b)[0])
+
+    def f(x, b):  # the loss value, from the same compiled program (a forward-only jit of the
+        return vg(x, b)[0][0]  # rollout loss would be one more ~20 s compile)
+
     return ctrl, one, x0, vg, f
 
 
@@ -171,12 +183,17 @@ def test_rollout_gradient_matches_fd_and_is_finite_with_saturated_torque():
 @pytest.mark.timeout(300)
 def test_differentiable_model_keeps_the_trajectory():
     """tuning.differentiable (one constraint-solver iteration, needed for reverse mode) leaves
-    the tracking rollout unchanged where no joint limit is active: final state within 1e-9."""
-    ctrl, one, *_ = _rollout_setup()
-    run = jax.jit(lambda mx: sim.env_rollout(ctrl, mx, one, 100))
+    the tracking rollout unchanged where no joint limit is active: final state within 1e-9.
+    And the loss value of the gradient test's compiled value-and-gradient (whose finite
+    differences that test takes) is this plain forward rollout's cost, to 1e-9 relative."""
+    ctrl, one, x0, vg, _ = _rollout_setup()
+    cost = tuning.tracking_cost(ctrl, ROLLOUT_WEIGHTS)
+    run = jax.jit(lambda mx: sim.env_rollout(ctrl, mx, one, 100, cost=cost))
     a, b = run(MX), run(tuning.differentiable(MX))
     np.testing.assert_allclose(np.asarray(a.qpos), np.asarray(b.qpos), atol=1e-9)
     np.testing.assert_allclose(np.asarray(a.qvel), np.asarray(b.qvel), atol=1e-9)
+    (val, _), _ = vg(x0, one.bounds)
+    np.testing.assert_allclose(float(val), float(b.cost), rtol=1e-9)
 
 
 def test_gain_box_projection_and_log_gains():
