@@ -79,10 +79,13 @@ def batched(ctrl):
     f = jax.jit(lambda t, p: ctrl.control(t, p))
 
     def run(terms, params):
+        # Sliced and stacked in numpy (the same float64 values; per-state eager JAX slicing
+        # of ~50 leaves cost more than the solves).
+        terms, params = jax.tree.map(np.asarray, (terms, params))
         n = terms.q.shape[0]
-        outs = [f(jax.tree.map(lambda a: a[i], terms), jax.tree.map(lambda a: a[i], params))
+        outs = [jax.tree.map(np.asarray, f(*jax.tree.map(lambda a: a[i], (terms, params))))
                 for i in range(n)]
-        return jax.tree.map(lambda *a: jnp.stack(a), *outs)
+        return jax.tree.map(lambda *a: np.stack(a), *outs)
 
     return run
 
@@ -140,10 +143,13 @@ def test_osf_equals_rhqp_when_no_inequality_is_active(states):
     assert np.max(rel) <= 1e-6, rel
 
 
-def level_accels(ctrl, terms, params, tau):
-    """Task accelerations A_k q̈ of every level at the returned torque."""
-    qdd = np.linalg.solve(np.asarray(terms.M), np.asarray(tau) - np.asarray(terms.h))
-    return [np.asarray(r.A) @ qdd for r in ctrl.rows(terms, params)]
+def level1_accels(ctrl, terms, params, tau):
+    """Level-1 task accelerations A_1 q̈ at the returned torques, for a batch of states
+    (q̈ = M⁻¹(τ − h); the rows of the batch in one vmapped evaluation)."""
+    A1 = np.asarray(jax.vmap(lambda t, p: ctrl.rows(t, p)[0].A)(terms, params))
+    M, h = np.asarray(terms.M), np.asarray(terms.h)
+    qdd = np.linalg.solve(M, (np.asarray(tau) - h)[..., None])[..., 0]
+    return np.einsum("bij,bj->bi", A1, qdd)
 
 
 @pytest.mark.timeout(600)
@@ -163,36 +169,28 @@ def test_strict_priority_lower_level_changes_do_not_move_level_1(states, formula
     cfg = cascade.CascadeConfig(formulation)
     n = 30
     terms = jax.tree.map(lambda a: a[:n], states)
-    rng = np.random.default_rng(3)
     results = {}
     for name, levels in variants.items():
         ctrl = controller.Controller(ROBOT, levels, cfg)
-        ps = []
-        for i in range(n):
-            t = jax.tree.map(lambda a: a[i], terms)
-            p = ctrl.default_params(t)
-            tg = list(p.targets)
-            tg[0] = tuple(x._replace(pos=x.pos + 0.03) for x in tg[0])
-            if len(tg) > 1:
-                tg[1] = tuple(x._replace(q=x.q + 0.3) for x in tg[1])
-            b = p.bounds._replace(tau_min=p.bounds.tau_min * 0.6, tau_max=p.bounds.tau_max * 0.6)
-            ps.append(p._replace(targets=tuple(tg), bounds=b))
-        params = jax.tree.map(lambda *a: jnp.stack(a), *ps)
+        p = jax.vmap(ctrl.default_params)(terms)  # per state, as a batch
+        tg = list(p.targets)
+        tg[0] = tuple(x._replace(pos=x.pos + 0.03) for x in tg[0])
+        if len(tg) > 1:
+            tg[1] = tuple(x._replace(q=x.q + 0.3) for x in tg[1])
+        b = p.bounds._replace(tau_min=p.bounds.tau_min * 0.6, tau_max=p.bounds.tau_max * 0.6)
+        params = p._replace(targets=tuple(tg), bounds=b)
         tau, info, _ = batched(ctrl)(terms, params)
         results[name] = (ctrl, params, np.asarray(tau), info)
-    del rng
     ref_ctrl, ref_params, ref_tau, ref_info = results["1 level"]
     feasible = np.asarray(jnp.linalg.norm(ref_info.levels[0].slack, axis=-1)) < 1e-8
     assert feasible.sum() >= 10
+    idx = np.flatnonzero(feasible)
+    sub = lambda tree: jax.tree.map(lambda a: a[idx], tree)
+    a1_ref = level1_accels(ref_ctrl, sub(terms), sub(ref_params), ref_tau[idx])
     for name, (ctrl, params, tau, _) in results.items():
-        for i in np.flatnonzero(feasible):
-            t = jax.tree.map(lambda a: a[i], terms)
-            p = jax.tree.map(lambda a: a[i], params)
-            a1 = level_accels(ctrl, t, p, tau[i])[0]
-            a1_ref = level_accels(ref_ctrl, t, jax.tree.map(lambda a: a[i], ref_params),
-                                  ref_tau[i])[0]
-            err = np.max(np.abs(a1 - a1_ref)) / max(1.0, np.max(np.abs(a1_ref)))
-            assert err <= 1e-6, (name, i, err)
+        a1 = level1_accels(ctrl, sub(terms), sub(params), tau[idx])
+        err = np.max(np.abs(a1 - a1_ref), axis=1) / np.maximum(1.0, np.max(np.abs(a1_ref), axis=1))
+        assert np.all(err <= 1e-6), (name, idx[err > 1e-6], err.max())
 
 
 def lexicographic_oracle(ctrl, terms, params):
