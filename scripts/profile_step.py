@@ -15,7 +15,8 @@ and timed as the median of ``--repeats`` calls after a warm-up call:
   ``hqp:`` prefix; each controls the same states twice (a cold step, then timed: the step
   warm-started from the cold step's state, as in a rollout);
 * kernels at the level-QP sizes: ``eigh``, ``cholesky``, ``cho_solve``, ``lu_solve`` of
-  15×15 and 45×45 (the fast path's KKT) matrices, and one level-1 QP (15 vars, 30 rows) by the interior point.
+  15×15 and 45×45 (the fast path's KKT) matrices, and one level-1 QP (15 vars, 30 rows) by
+  the interior point.
 
 Per component: µs per batched call and ns per env. A step of the controlled rollout costs about
 ``terms + rows + cascade + physics``. ``--json PATH`` writes everything.
