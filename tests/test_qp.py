@@ -7,6 +7,7 @@ common shape) so the file compiles a handful of programs only.
 from __future__ import annotations
 
 import collections
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -151,24 +152,28 @@ def _small_problem(seed=0):
     return dict(P=P, q=q, A=A, l=l, u=u)
 
 
+@functools.cache
+def _grad_dot(mode):
+    """Jitted ``Q, c -> ∂(cᵀx*(Q))/∂Q`` in one gradient mode, compiled once per mode and
+    shape and shared by the gradient tests (c is an argument, not a constant)."""
+    return jax.jit(jax.grad(lambda Q, c: jnp.dot(qp.solve(Q, qp.ADMMSettings(grad=mode)).x, c)))
+
+
 @pytest.mark.timeout(120)
 def test_non_finite_input():
     """NaN / inf inputs: status NON_FINITE, finite x (the warm start), finite gradients."""
     p = _small_problem()
     Q = _qp(p)
     solve = jax.jit(qp.solve)
-    # One compiled gradient per mode, reused for every poisoned field (same shapes).
-    grads = {mode: jax.jit(jax.grad(lambda Q, S=qp.ADMMSettings(grad=mode):
-                                    jnp.sum(qp.solve(Q, S).x)))
-             for mode in ("unrolled", "implicit")}
+    ones = jnp.asarray(np.ones(8))  # d(Σ x*)/dQ, one compiled gradient per mode for all fields
     for field, val in (("q", np.nan), ("P", np.inf), ("A", np.nan), ("l", np.nan)):
         bad = Q._replace(**{field: getattr(Q, field).at[0].set(val)})
         warm = qp.QPState(jnp.ones(8), jnp.zeros(12), jnp.zeros(12))
         sol = solve(bad, warm=warm)
         assert int(sol.status) == qp.NON_FINITE
         np.testing.assert_array_equal(np.asarray(sol.x), np.ones(8))
-        for mode, grad in grads.items():
-            g = grad(bad)
+        for mode in ("unrolled", "implicit"):
+            g = _grad_dot(mode)(bad, ones)
             assert all(np.all(np.isfinite(np.asarray(v))) for v in g), (field, mode)
 
 
@@ -229,8 +234,7 @@ def test_gradients_vs_finite_differences(mode):
     Ax = p["A"] @ xr
     inactive_gap = np.minimum(Ax - p["l"], p["u"] - Ax)[~act]
     assert act.sum() >= 2 and np.all(inactive_gap > 1e-3)  # strict complementarity
-    S = qp.ADMMSettings(grad=mode)
-    g = jax.jit(jax.grad(lambda Q: jnp.dot(qp.solve(Q, S).x, c)))(_qp(p))
+    g = _grad_dot(mode)(_qp(p), jnp.asarray(c))
     h = 1e-6
 
     def fd(field, idx, sym=False):
@@ -262,11 +266,8 @@ def test_gradients_vs_finite_differences(mode):
 def test_unrolled_matches_implicit():
     """Both gradient modes agree to 1e-6 relative on a converged, strictly complementary QP."""
     p = _small_problem()
-    c = jnp.arange(8.0)
-    gs = [
-        jax.jit(jax.grad(lambda Q, m=m: jnp.dot(qp.solve(Q, qp.ADMMSettings(grad=m)).x, c)))(_qp(p))
-        for m in ("unrolled", "implicit")
-    ]
+    c = jnp.asarray(np.arange(8.0))
+    gs = [_grad_dot(m)(_qp(p), c) for m in ("unrolled", "implicit")]
     for a, b in zip(*gs, strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
 

@@ -155,22 +155,28 @@ def test_orientation_error_rate(angle):
 
 @pytest.mark.timeout(120)
 def test_gradients_finite_at_identity_and_pi():
-    """Derivatives exist (no NaN) at the removable singularities and match FD elsewhere."""
+    """Derivatives exist (no NaN) at the removable singularities and match FD elsewhere.
+
+    (The derivative functions are jitted, each compiled once for the points it is evaluated
+    at; eagerly, every primitive of their branches compiled on its own: ~370 compiles.)"""
     eye = jnp.eye(3)
+    jac_log, jac_exp = jax.jit(jax.jacfwd(so3.so3_log)), jax.jit(jax.jacfwd(so3.so3_exp))
+    jac_log_rev = jax.jit(jax.jacrev(so3.so3_log))
+    jac_log_exp = jax.jit(jax.jacfwd(lambda x: so3.so3_log(so3.so3_exp(x))))
     # d log(I + [w]) = w : the Jacobian of log at I is the vee map.
-    J = jax.jacfwd(so3.so3_log)(eye)
+    J = jac_log(eye)
     w = np.array([0.3, -0.2, 0.5])
     np.testing.assert_allclose(jnp.einsum("iab,ab->i", J, so3.skew(w)), w, atol=1e-14)
     # exp at 0: d exp(0)[v] = [v]; second derivatives finite.
-    Jexp = jax.jacfwd(so3.so3_exp)(jnp.zeros(3))
+    Jexp = jac_exp(jnp.zeros(3))
     np.testing.assert_allclose(jnp.einsum("abi,i->ab", Jexp, w), so3.skew(w), atol=1e-14)
-    H = jax.hessian(lambda p: jnp.sum(so3.so3_exp(p) ** 3))(jnp.zeros(3))
+    H = jax.jit(jax.hessian(lambda p: jnp.sum(so3.so3_exp(p) ** 3)))(jnp.zeros(3))
     assert np.all(np.isfinite(H))
     # Gradient of a loss on the orientation error at zero error.
     R = jnp.asarray(_random_rot(np.random.default_rng(6)))
-    g = jax.grad(
+    g = jax.jit(jax.grad(
         lambda Rd: jnp.sum(so3.orientation_error(Rd, R) ** 2 + so3.orientation_error(Rd, R))
-    )(R)
+    ))(R)
     assert np.all(np.isfinite(g))
     # At angle pi (every Shepperd branch) and just below it.
     for phi in [
@@ -179,19 +185,16 @@ def test_gradients_finite_at_identity_and_pi():
         _random_phi(np.random.default_rng(7), np.pi - 1e-9),
     ]:
         Rpi = so3.so3_exp(jnp.asarray(phi))
-        assert np.all(np.isfinite(jax.jacfwd(so3.so3_log)(Rpi)))
-        assert np.all(np.isfinite(jax.jacrev(so3.so3_log)(Rpi)))
-        assert np.all(np.isfinite(jax.jacfwd(so3.so3_exp)(jnp.asarray(phi))))
+        assert np.all(np.isfinite(jac_log(Rpi)))
+        assert np.all(np.isfinite(jac_log_rev(Rpi)))
+        assert np.all(np.isfinite(jac_exp(jnp.asarray(phi))))
     # Generic point: jvp of log∘exp is the identity (FD-free oracle), 1e-10.
     p = jnp.asarray([0.4, -1.1, 0.7])
-    Jle = jax.jacfwd(lambda x: so3.so3_log(so3.so3_exp(x)))(p)
-    np.testing.assert_allclose(Jle, np.eye(3), atol=1e-10)
+    np.testing.assert_allclose(jac_log_exp(p), np.eye(3), atol=1e-10)
     # And small angles just above / below the Taylor switch (1e-10).
     for a in [0.0999, 0.1001, 0.00999, 0.01001]:
         p = jnp.asarray(_random_phi(np.random.default_rng(8), a))
-        np.testing.assert_allclose(
-            jax.jacfwd(lambda x: so3.so3_log(so3.so3_exp(x)))(p), np.eye(3), atol=1e-10
-        )
+        np.testing.assert_allclose(jac_log_exp(p), np.eye(3), atol=1e-10)
 
 
 @pytest.mark.timeout(120)
