@@ -75,15 +75,20 @@ def batched(ctrl):
 
     (On this 2-core XLA:CPU a vmapped batch of the cascade — batched LAPACK calls inside the
     fixed-iteration loops — can deadlock on the shared thread pool, DESIGN §5; one compiled
-    single-instance call per state is also faster here.)"""
-    f = jax.jit(lambda t, p: ctrl.control(t, p))
+    single-instance call per state is also faster here.)
+
+    Every state starts from the zero warm start ``ctrl.init_state()``, passed in: the same
+    program as ``jax.jit(ctrl.control)`` in test_reliability.py and tests/f32_accuracy.py,
+    which the session's compilation cache then compiles once (tests/conftest.py)."""
+    f = jax.jit(ctrl.control)
+    s0 = jax.tree.map(np.asarray, ctrl.init_state())
 
     def run(terms, params):
         # Sliced and stacked in numpy (the same float64 values; per-state eager JAX slicing
         # of ~50 leaves cost more than the solves).
         terms, params = jax.tree.map(np.asarray, (terms, params))
         n = terms.q.shape[0]
-        outs = [jax.tree.map(np.asarray, f(*jax.tree.map(lambda a: a[i], (terms, params))))
+        outs = [jax.tree.map(np.asarray, f(*jax.tree.map(lambda a: a[i], (terms, params)), s0))
                 for i in range(n)]
         return jax.tree.map(lambda *a: np.stack(a), *outs)
 
@@ -337,7 +342,8 @@ def test_non_finite_input_gives_finite_limited_fallback():
     t = jax.tree.map(lambda a: a[0], random_terms(1, seed=10))
     p = BASE.default_params(t)
     bad = t._replace(qd=t.qd.at[3].set(jnp.nan))
-    tau, info, _ = jax.jit(BASE.control)(bad, p)
+    one = lambda tree: jax.tree.map(lambda a: jnp.asarray(a)[None], tree)
+    tau, info, _ = jax.tree.map(lambda a: a[0], batched(BASE)(one(bad), one(p)))
     tau = np.asarray(tau)
     assert np.all(np.isfinite(tau))
     assert int(info.status) & cascade.NON_FINITE_INPUT
