@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# The GPU benchmarks the README quotes, in the batches one `device` call can hold (≤ 10 min each); at most 8 files per phase land in OUTDIR.
+#
+#   bash scripts/gpu_suite.sh PHASE OUTDIR
+#
+# PHASE: throughput (bench_gpu compacted/plain/float64 + profile_step, issue #6),
+#        grad (bench_grad + gain sweep vs gradient tuning, issue #7),
+#        qp (bench_qp batched on the GPU, issue #3).
+# Every step runs under its own `timeout` so that one slow step still leaves the others' JSON.
+# The GPU machine has no MuJoCo: see ../shared/gpu/README.md (wheels carried in .whl/).
+set -uo pipefail
+PHASE="$1"
+OUT="$2"
+mkdir -p "$OUT"
+export PYTHONUNBUFFERED=1
+step() {  # step SECONDS NAME CMD...
+  local secs="$1" name="$2"
+  shift 2
+  local t0=$SECONDS
+  timeout "$secs" "$@" >"$OUT/$name.log" 2>&1
+  echo "[gpu_suite] $name rc=$? $((SECONDS - t0)) s"
+  tail -n 4 "$OUT/$name.log"
+}
+case "$PHASE" in
+  throughput)
+    step 240 bench_gpu_f32 python3 scripts/bench_gpu.py --batches 4096,16384,65536 --steps 100 \
+      --repeats 2 --json "$OUT/bench_gpu_f32.json"
+    step 90 bench_gpu_plain python3 scripts/bench_gpu.py --batches 16384 --steps 100 --repeats 2 \
+      --no-compact --skip-physics --json "$OUT/bench_gpu_plain.json"
+    step 120 bench_gpu_f64 python3 scripts/bench_gpu.py --batches 16384 --steps 100 --repeats 2 \
+      --x64 --json "$OUT/bench_gpu_f64.json"
+    step 140 profile python3 scripts/profile_step.py --batch 16384 --repeats 5 \
+      --variants ipm-compact,ipm-nowarm,osf --json "$OUT/profile.json"
+    ;;
+  grad)
+    step 240 bench_grad python3 scripts/bench_grad.py --batches 1024 --steps 1000 --repeats 1 \
+      --no-warmup --json "$OUT/bench_grad.json"
+    step 150 sweep python3 scripts/gain_sweep.py --n 4096 --steps 1000 --reps 4 --out /tmp/sweep \
+      --json "$OUT/sweep.json"
+    step 200 tune python3 scripts/tune_gains.py --iters 20 --batch 64 --steps 1000 --eval 64 \
+      --grid 0 --sweep /tmp/sweep --lr 0.3 --out /tmp/tune
+    cp /tmp/tune/summary.json "$OUT/tune_summary.json"
+    cp /tmp/tune/loss_curve.png "$OUT/tune_loss_curve.png"
+    ;;
+  qp)
+    step 500 bench_qp python3 scripts/bench_qp.py --device gpu --dtype float32 --skip-sweep \
+      --refs '' --json "$OUT/bench_qp_gpu.json"
+    ;;
+  *)
+    echo "unknown phase $PHASE" >&2
+    exit 2
+    ;;
+esac
