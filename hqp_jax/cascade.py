@@ -50,7 +50,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from hqp_jax import ipm
+from hqp_jax import ipm, precision
 from hqp_jax import qp as qpsolve
 from hqp_jax.dynamics import Terms
 from hqp_jax.tasks import TaskRows
@@ -336,6 +336,7 @@ def _null_basis_normalized(Rn: jax.Array, rank_tol: float) -> tuple[jax.Array, j
 
 
 @_null_basis_normalized.defjvp
+@precision.highest
 def _null_basis_normalized_jvp(rank_tol, primals, tangents):
     (Rn,), (dRn,) = primals, tangents
     lam, V = jnp.linalg.eigh(Rn.T @ Rn)
@@ -444,6 +445,7 @@ def _warm_level_fwd(settings, eq_rows, batch, problem, warm, warm_y):
     return sol, (problem, sol, warm, warm_y)
 
 
+@precision.highest
 def _warm_level_bwd(settings, eq_rows, batch, res, g):
     problem, sol, warm, warm_y = res
     grads, _ = qpsolve._solve_implicit_bwd(settings, (problem, sol, None), g)
@@ -489,6 +491,7 @@ def init_state(config: CascadeConfig, nv: int, task_dims: Sequence[int]) -> Casc
     return CascadeState(x=tuple(xs), y=tuple(ys))
 
 
+@precision.highest
 def solve(
     config: CascadeConfig,
     terms: Terms,

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hqp_jax import cascade, tasks
+from hqp_jax import cascade, precision, tasks
 from hqp_jax import qp as qpmod
 from hqp_jax.dynamics import Terms
 from hqp_jax.robot import Robot
@@ -145,6 +145,7 @@ class Controller:
             gains.append(tuple(gl))
         return Params(targets=tuple(targets), gains=tuple(gains), bounds=self.default_bounds())
 
+    @precision.highest
     def rows(self, terms: Terms, params: Params) -> list[tasks.TaskRows]:
         """Task rows of every level at ``terms`` (eqs. 21–23)."""
         out = []
@@ -158,6 +159,7 @@ class Controller:
             out.append(tasks.stack(blocks))
         return out
 
+    @precision.highest
     def control(
         self, terms: Terms, params: Params, state: cascade.CascadeState | None = None
     ) -> tuple[jax.Array, cascade.CascadeInfo, cascade.CascadeState]:

@@ -25,6 +25,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from hqp_jax import precision
 from hqp_jax.robot import Robot
 
 
@@ -65,6 +66,7 @@ def put_model(robot: Robot) -> mjx.Model:
     return mjx.put_model(robot.model)
 
 
+@precision.highest
 def smooth_stages(mx: mjx.Model, d: mjx.Data) -> mjx.Data:
     """Run the smooth-dynamics stages the controller needs on ``d`` (qpos, qvel set).
 
@@ -93,6 +95,7 @@ def _frame_masks(robot: Robot) -> np.ndarray:
     return masks
 
 
+@precision.highest
 def terms_from_mjx_data(robot: Robot, mx: mjx.Model, d: mjx.Data) -> Terms:
     """Assemble :class:`Terms` from MJX data on which :func:`smooth_stages` has run.
 

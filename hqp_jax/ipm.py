@@ -39,6 +39,7 @@ import numpy as np
 from jax import lax
 from jax.scipy.linalg import cho_factor, cho_solve
 
+from hqp_jax import precision
 from hqp_jax import qp as qpmod
 from hqp_jax.qp import (
     INF_BOUND,
@@ -259,6 +260,7 @@ def _implicit_fwd(settings, eq_rows, qp, warm):
     return sol, (qp, sol, warm)
 
 
+@precision.highest
 def _implicit_bwd(settings, eq_rows, res, g):
     return qpmod._solve_implicit_bwd(settings, res, g)
 
@@ -267,6 +269,7 @@ _implicit = jax.custom_vjp(lambda s, e, qp, warm: _core(s, qp, warm, e), nondiff
 _implicit.defvjp(_implicit_fwd, _implicit_bwd)
 
 
+@precision.highest
 def solve(qp: QP, settings: IPMSettings = IPMSettings(), warm: QPState | None = None,
           eq_rows: tuple[int, ...] | None = None) -> QPSolution:
     """Solve ``min ½xᵀPx + qᵀx s.t. l ≤ Ax ≤ u`` with a fixed number of Newton steps.

@@ -74,6 +74,8 @@ import jax.numpy as jnp
 from jax import lax
 from jax.scipy.linalg import cho_factor, cho_solve
 
+from hqp_jax import precision
+
 Array = jax.Array
 
 SOLVED, MAX_ITER, PRIMAL_INFEASIBLE, DUAL_INFEASIBLE, NON_FINITE = 0, 1, 2, 3, 4
@@ -305,6 +307,7 @@ def _cast(qp: QP) -> QP:
 # setup / iterate
 
 
+@precision.highest
 def setup(qp: QP, settings: ADMMSettings = ADMMSettings()) -> Factorization:
     """Equilibrate, choose per-row rho and factor once (see the module docstring).
 
@@ -374,6 +377,7 @@ def _iterate_scaled(f: Factorization, s: QPState, settings: ADMMSettings, iters:
     )
 
 
+@precision.highest
 def iterate(
     fact: Factorization, state: QPState, settings: ADMMSettings = ADMMSettings()
 ) -> QPState:
@@ -554,6 +558,7 @@ def _solve_implicit_fwd(settings, qp, warm):
     return sol, (qp, sol, warm)
 
 
+@precision.highest
 def _solve_implicit_bwd(settings, res, g):
     qp_in, sol, warm = res
     qp = _cast(qp_in)
@@ -582,6 +587,7 @@ _solve_implicit.defvjp(_solve_implicit_fwd, _solve_implicit_bwd)
 # public entry points
 
 
+@precision.highest
 def solve(
     qp: QP, settings: ADMMSettings = ADMMSettings(), warm: QPState | None = None
 ) -> QPSolution:
@@ -611,6 +617,7 @@ def warm_state(sol: QPSolution) -> QPState:
 # warm active-set step (used by the cascade's real-time fast path)
 
 
+@precision.highest
 def active_set_solve(
     qp: QP, lower: Array, upper: Array, refine: int = 3, delta: float = 1e-10
 ) -> tuple[Array, Array, Array]:
