@@ -49,6 +49,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from hqp_jax import ipm, precision
 from hqp_jax import qp as qpsolve
@@ -361,6 +362,19 @@ def _reduced_solve(P, q, C, lo, hi, x0, Z, warm_x, warm_y, settings, eq_rows=(),
     Cx0 = C @ x0
     Az = C @ Z
     lz, uz = lo - Cx0, hi - Cx0
+    # A row that is numerically zero on the null space (already held by the pins) cannot
+    # change at this level: drop it (zero row, no bounds). Left in, the solver's row
+    # normalization turns its round-off offset (lo − C x0 ≈ ±1e-14) divided by ‖C_i Z‖
+    # (≈ 1e-15) into a spurious bound at O(1…100) along the free directions — found as a
+    # level solved "optimally" at the wrong point (scripts of issue #4: 2 of 200 hard states).
+    # Equality rows (hqp's dynamics at level 1) are kept.
+    dead_tol = max(1e-9, 100.0 * float(jnp.finfo(C.dtype).eps))
+    dead = jnp.sum(Az * Az, axis=1) <= dead_tol**2 * jnp.sum(C * C, axis=1)
+    if eq_rows:
+        dead = dead & ~np.isin(np.arange(C.shape[0]), eq_rows)
+    Az = jnp.where(dead[:, None], 0.0, Az)
+    lz = jnp.where(dead, -jnp.inf, lz)
+    uz = jnp.where(dead, jnp.inf, uz)
     problem = qpsolve.QP(P=Pz, q=qz, A=Az, l=lz, u=uz)
     if isinstance(settings, ipm.IPMSettings):
         # Start at the higher level's solution (z = 0), which is feasible for this level.
@@ -456,8 +470,13 @@ _warm_level_solve.defvjp(_warm_level_fwd, _warm_level_bwd)
 
 
 def _finite(tree) -> jax.Array:
-    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]
-    return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
+    """Whether every entry of every leaf is finite — one fused reduction over all leaves
+    (a reduction per leaf was ~25 separate kernels on the CPU's real-time path)."""
+    leaves = jax.tree.leaves(tree)
+    if not leaves:
+        return jnp.asarray(True)
+    dtype = jnp.result_type(*leaves)
+    return jnp.all(jnp.isfinite(jnp.concatenate([jnp.ravel(x).astype(dtype) for x in leaves])))
 
 
 def _sanitize(tree):
@@ -585,9 +604,17 @@ def _hierarchy(config, terms, levels, bounds, state, L, Minv):
     eq_mask = jnp.asarray(lay.rows_eq)
     eq_rows = tuple(i for i, e in enumerate(lay.rows_eq) if e)
     batch = (config.batch_axis, config.fallback_capacity)
+    # hqp's dynamics rows are equality rows of level 1 only; below, they join the pins like
+    # every achieved task value, so their rank in the reduced space is decided by the same
+    # null-space threshold as in rhqp. Kept as equality rows there, they became numerically
+    # dependent on the null space (singular values ~1e-15, right-hand side inconsistent by
+    # level 1's 1e-10 residual) and the interior point's multipliers diverged (|ν| ~ 1e33).
+    lo_low = jnp.where(eq_mask, -jnp.inf, lay.rows_lo)
+    hi_low = jnp.where(eq_mask, jnp.inf, lay.rows_hi)
     for k, rows in enumerate(levels):
         G, c = lay.task(rows)
-        C, lo, hi = lay.rows_C, lay.rows_lo, lay.rows_hi
+        C = lay.rows_C
+        lo, hi = (lay.rows_lo, lay.rows_hi) if k == 0 else (lo_low, hi_low)
         eqk = eq_mask
         if config.slack_bounded(k):
             # w = c − G x ∈ [w̲, w̄]  ⇔  c − w̄ ≤ G x ≤ c − w̲
@@ -598,19 +625,21 @@ def _hierarchy(config, terms, levels, bounds, state, L, Minv):
         R = jnp.concatenate(pins) if pins else jnp.zeros((0, lay.n_x), x.dtype)
         Z, n_free = _null_basis(R, lay.n_x, config.rank_tol)
         x, sol = _reduced_solve(
-            G.T @ G, -G.T @ c, C, lo, hi, x, Z, state.x[k], state.y[k], config.qp, eq_rows,
-            config.warm_active_set, batch)
+            G.T @ G, -G.T @ c, C, lo, hi, x, Z, state.x[k], state.y[k], config.qp,
+            eq_rows if k == 0 else (), config.warm_active_set, batch)
         frozen = _frozen(config, sol.y, C @ x, lo, hi, eqk)
+        if k == 0 and eq_rows:
+            pins.append(C * eq_mask[:, None])  # zero rows are ignored by _null_basis
         pins += [G, C * frozen[:, None]]
         infos.append(_info(sol, frozen, n_free, _fast_path(config, config.qp)))
         xs.append(x)
         ys.append(sol.y)
     R = jnp.concatenate(pins)
     Z, n_free = _null_basis(R, lay.n_x, config.rank_tol)
-    C, lo, hi = lay.rows_C, lay.rows_lo, lay.rows_hi
+    C, lo, hi = lay.rows_C, lo_low, hi_low
     reg_settings = config.reg_qp or config.qp
     x, sol = _reduced_solve(lay.reg_P, lay.reg_q, C, lo, hi, x, Z, state.x[-1], state.y[-1],
-                            reg_settings, eq_rows, config.warm_active_set, batch)
+                            reg_settings, (), config.warm_active_set, batch)
     frozen = _frozen(config, sol.y, C @ x, lo, hi, eq_mask)
     infos.append(_info(sol, frozen, n_free, _fast_path(config, reg_settings)))
     xs.append(x)

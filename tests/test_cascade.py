@@ -106,11 +106,14 @@ def states():
 
 @pytest.mark.timeout(900)
 def test_rhqp_equals_hqp_on_200_states_with_active_bounds(states):
-    """Same tasks, bounds, objective → same τ: ≤ 1e-6 relative (‖Δτ‖∞ / max(1, ‖τ‖∞)) on
-    ≥ 98 % of 200 random states, where most have active torque / acceleration bounds and level 1
-    is infeasible in about half (measured: 198–199 of 200 at the default 50 interior-point
-    steps; the rest are degenerate level-2 problems where one formulation's fixed budget ends
-    early — reported in the issue note)."""
+    """Same tasks, bounds, objective → same τ: ≤ 1e-6 relative (‖Δτ‖∞ / max(1, ‖τ‖∞)) on all
+    200 random states, where most have active torque / acceleration bounds and level 1 is
+    infeasible in about half (measured: max 6.3e-8, median 1.2e-11). Two states (162, 190)
+    differed by 2e-3 / 2e-2 until hqp's dynamics rows were handed to the lower levels as pins
+    and rows dead on the null space were dropped (``cascade._hierarchy``,
+    ``cascade._reduced_solve``). On other seeds (10, 20, 30) 597 of 600 states agree; the
+    other 3 at 1.3e-6…2.4e-6, where one formulation's level 1 stops at |w₁| ~ 1e-6 of an
+    exactly feasible task (the interior point's tolerance is on the objective ½|w|²)."""
     params = random_params(BASE, states, seed=1)
     out = {}
     for f in ("rhqp", "hqp"):
@@ -124,7 +127,7 @@ def test_rhqp_equals_hqp_on_200_states_with_active_bounds(states):
     frac = np.mean(rel <= 1e-6)
     print(f"rhqp vs hqp: {frac:.3f} within 1e-6; median {np.median(rel):.2e}, max {rel.max():.2e}"
           f"; states with active bounds {np.mean(n_active > 0):.2f}")
-    assert frac >= 0.98, np.sort(rel)[-5:]
+    assert frac == 1.0, (np.argsort(rel)[-5:], np.sort(rel)[-5:])
     for f in ("rhqp", "hqp"):
         tau = out[f][0]
         p = params.bounds
