@@ -619,7 +619,7 @@ def warm_state(sol: QPSolution) -> QPState:
 
 @precision.highest
 def active_set_solve(
-    qp: QP, lower: Array, upper: Array, refine: int = 3, delta: float = 1e-10
+    qp: QP, lower: Array, upper: Array, refine: int | None = None, delta: float = 1e-10
 ) -> tuple[Array, Array, Array]:
     """Solve the QP on a *guessed* active set and certify the result.
 
@@ -634,7 +634,10 @@ def active_set_solve(
     Args:
         qp: the problem.
         lower, upper: (m,) bool guesses of the rows at their lower / upper bound.
-        refine, delta: static refinement parameters.
+        refine, delta: static refinement parameters; ``refine=None`` is 1 step in float64
+            (its regularization 1e-10 leaves an error ~1e-10 · cond that one step squares) and
+            3 in float32 (regularization 1e-6). Each step is two LAPACK triangular solves,
+            ~3 µs each on the CPU's real-time path; the certificate guards the result either way.
 
     Returns:
         (x, y, certified): the candidate, its multipliers (OSQP sign convention) and whether
@@ -645,6 +648,8 @@ def active_set_solve(
     dtype = q.dtype
     f64 = jnp.finfo(dtype).bits >= 64
     tol = 1e-9 if f64 else 1e-4
+    if refine is None:
+        refine = 1 if f64 else 3
     l_fin, u_fin = l > -INF_BOUND, u < INF_BOUND
     eq = (l == u) & l_fin & u_fin
     lower = (lower | eq) & l_fin
