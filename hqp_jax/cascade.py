@@ -384,7 +384,10 @@ def _reduced_solve(P, q, C, lo, hi, x0, Z, warm_x, warm_y, settings, eq_rows=(),
         if not fast:
             sol = ipm.solve(problem, settings, warm, eq_rows=eq_rows)
         else:
-            sol = _warm_level_solve(settings, eq_rows, batch, problem, warm, warm_y)
+            # The previous control step's solution centres the fast path's candidate along
+            # the level's non-unique directions (see qp.active_set_solve's x_ref).
+            z_ref = Z.T @ (warm_x - x0)
+            sol = _warm_level_solve(settings, eq_rows, batch, problem, warm, warm_y, z_ref)
     else:
         zw = Z.T @ (warm_x - x0)
         warm = qpsolve.QPState(x=zw, z=jnp.clip(Az @ zw, lz, uz), y=warm_y)
@@ -392,7 +395,7 @@ def _reduced_solve(P, q, C, lo, hi, x0, Z, warm_x, warm_y, settings, eq_rows=(),
     return x0 + Z @ sol.x, sol
 
 
-def _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y):
+def _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y, z_ref):
     """Fast path of a level: the previous control step's active set (rows with a clearly
     non-zero multiplier), solved exactly and certified by the KKT conditions; the interior
     point runs only when the certificate fails (``lax.cond``: on a single instance only the
@@ -400,7 +403,7 @@ def _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y):
     over the named ``batch`` axis only the failed envs, see :func:`_compacted_fallback`)."""
     f64 = jnp.finfo(problem.q.dtype).bits >= 64
     thr = (1e-9 if f64 else 1e-4) * (1.0 + jnp.max(jnp.abs(warm_y)))
-    zc, yc, ok = qpsolve.active_set_solve(problem, warm_y < -thr, warm_y > thr)
+    zc, yc, ok = qpsolve.active_set_solve(problem, warm_y < -thr, warm_y > thr, x_ref=z_ref)
 
     def fast_sol():
         zcl = jnp.clip(problem.A @ zc, problem.l, problem.u)
@@ -454,16 +457,17 @@ def _compacted_fallback(full, axis: str, capacity: float, ok, args):
 _warm_level_solve = jax.custom_vjp(_warm_level_core, nondiff_argnums=(0, 1, 2))
 
 
-def _warm_level_fwd(settings, eq_rows, batch, problem, warm, warm_y):
-    sol = _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y)
-    return sol, (problem, sol, warm, warm_y)
+def _warm_level_fwd(settings, eq_rows, batch, problem, warm, warm_y, z_ref):
+    sol = _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y, z_ref)
+    return sol, (problem, sol, warm, warm_y, z_ref)
 
 
 @precision.highest
 def _warm_level_bwd(settings, eq_rows, batch, res, g):
-    problem, sol, warm, warm_y = res
+    problem, sol, warm, warm_y, z_ref = res
     grads, _ = qpsolve._solve_implicit_bwd(settings, (problem, sol, None), g)
-    return grads, jax.tree.map(jnp.zeros_like, warm), jnp.zeros_like(warm_y)
+    zeros = jax.tree.map(jnp.zeros_like, (warm, warm_y, z_ref))
+    return (grads, *zeros)
 
 
 _warm_level_solve.defvjp(_warm_level_fwd, _warm_level_bwd)

@@ -619,7 +619,8 @@ def warm_state(sol: QPSolution) -> QPState:
 
 @precision.highest
 def active_set_solve(
-    qp: QP, lower: Array, upper: Array, refine: int | None = None, delta: float = 1e-10
+    qp: QP, lower: Array, upper: Array, refine: int | None = None, delta: float = 1e-10,
+    x_ref: Array | None = None,
 ) -> tuple[Array, Array, Array]:
     """Solve the QP on a *guessed* active set and certify the result.
 
@@ -638,6 +639,11 @@ def active_set_solve(
             (its regularization 1e-10 leaves an error ~1e-10 · cond that one step squares) and
             3 in float32 (regularization 1e-6). Each step is two LAPACK triangular solves,
             ~3 µs each on the CPU's real-time path; the certificate guards the result either way.
+        x_ref: (n,) centre of the regularization (default 0). Where the QP's optimum is not
+            unique (P singular on the free directions, as a level's ``GᵀG`` on its task's null
+            space) the candidate keeps ``x_ref``'s component along them: with the previous
+            control step's solution there, the candidate stays feasible where the minimum-norm
+            point would cross a bound (measured on hard states: see ``cascade``).
 
     Returns:
         (x, y, certified): the candidate, its multipliers (OSQP sign convention) and whether
@@ -667,7 +673,8 @@ def active_set_solve(
     Kr = K0 + jnp.diag(jnp.concatenate([jnp.full(n, reg, dtype), -reg * act]))
     rhs = jnp.concatenate([-q, act * b])
     lu = jax.scipy.linalg.lu_factor(Kr)
-    w = jax.scipy.linalg.lu_solve(lu, rhs)
+    pull = jnp.zeros(n, dtype) if x_ref is None else reg * jnp.asarray(x_ref, dtype)
+    w = jax.scipy.linalg.lu_solve(lu, rhs + jnp.concatenate([pull, jnp.zeros_like(b)]))
     for _ in range(refine):
         w = w + jax.scipy.linalg.lu_solve(lu, rhs - K0 @ w)
     x, y = w[:n], act * w[n:]

@@ -137,6 +137,34 @@ def test_rhqp_equals_hqp_on_200_states_with_active_bounds(states):
 
 
 @pytest.mark.timeout(600)
+@pytest.mark.parametrize("formulation", ["rhqp", "hqp"])
+def test_warm_active_set_certifies_a_repeated_hard_state(states, formulation):
+    """Solving the same hard state again from its own solution must take the fast path: the
+    previous active set is right. Level 1 of these states is often infeasible with a
+    non-unique optimum (GᵀG singular on the task's null space); the candidate used to be the
+    minimum-norm point of the optimal set, which crossed a bound in 47 % (rhqp) / 71 % (hqp)
+    of 100 states with no strongly active bound, so the interior point ran. Centred on the
+    previous solution (``qp.active_set_solve(x_ref=...)``): 93 % / 98 % measured; ≥ 85 %
+    asserted, the same torque as the cold solve to 1e-6."""
+    n = 100
+    sub = jax.tree.map(lambda a: a[:n], states)
+    params = random_params(BASE, sub, seed=1)
+    ctrl = config(formulation)
+    f = jax.jit(ctrl.control)
+    fast, rel = [], []
+    for i in range(n):
+        t, p = jax.tree.map(lambda a: np.asarray(a[i]), (sub, params))
+        tau0, _, s = f(t, p, jax.tree.map(np.asarray, ctrl.init_state()))
+        tau1, info, _ = f(t, p, s)
+        fast.append([bool(lv.fast) for lv in info.levels])
+        rel.append(float(np.max(np.abs(tau1 - tau0)) / max(1.0, float(np.max(np.abs(tau0))))))
+    frac = np.mean(fast, axis=0)
+    print(f"{formulation}: warm re-solve certified per level {frac}, max Δτ {max(rel):.1e}")
+    assert frac[0] >= 0.85 and np.all(frac[1:] >= 0.95), frac
+    assert max(rel) <= 1e-6, max(rel)
+
+
+@pytest.mark.timeout(600)
 def test_osf_equals_rhqp_when_no_inequality_is_active(states):
     """With wide bounds and the acceleration-energy regularization, rhqp is OSF: 1e-6 rel."""
     sub = jax.tree.map(lambda a: a[:40], states)

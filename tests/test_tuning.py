@@ -167,10 +167,14 @@ def test_rollout_gradient_matches_fd_and_is_finite_with_saturated_torque():
         an, fd = _fd_check(lambda x: f(x, bounds), x0, g, rng, eps=1e-6)
         assert abs(an - fd) <= RTOL * abs(fd), (an, fd)
     # Per-group checks: every gain and the hand masses get a non-zero, FD-consistent gradient.
+    # Step 1e-4 in log-gain: kvj's component is ~1e-3 of the others, and at 1e-6 its central
+    # difference sat at the loss's round-off (FD moved by 7e-4 relative between two builds
+    # whose analytic gradients agree to 1e-12); the truncation error at 1e-4 is ~1e-8.
     for i in range(3):
-        e = jnp.zeros(3).at[i].set(1e-6)
+        e = jnp.zeros(3).at[i].set(1e-4)
         fd = (f(dict(x0, log_g=x0["log_g"] + e), bounds)
-              - f(dict(x0, log_g=x0["log_g"] - e), bounds)) / 2e-6
+              - f(dict(x0, log_g=x0["log_g"] - e), bounds)) / 2e-4
+        print(f"d loss / d log_g[{i}]: analytic {float(g['log_g'][i]):.9e}, FD {float(fd):.9e}")
         assert abs(float(g["log_g"][i]) - float(fd)) <= RTOL * abs(float(fd)), (i, g, fd)
     tight = bounds._replace(tau_min=0.1 * bounds.tau_min, tau_max=0.1 * bounds.tau_max)
     (val_t, metrics_t), g_t = vg(x0, tight)
