@@ -33,11 +33,13 @@ case "$PHASE" in
       --variants ipm-compact,ipm-nowarm,osf --json "$OUT/profile.json"
     ;;
   grad)
-    step 240 bench_grad python3 scripts/bench_grad.py --batches 1024 --steps 1000 --repeats 1 \
+    # Measured on an H200 (2026-12-13): bench_grad 155 s (compile 31 + 109 s), the sweep 70 s,
+    # tune_gains 110 s compile + 9 s per iteration + the held-out evaluation.
+    step 180 bench_grad python3 scripts/bench_grad.py --batches 1024 --steps 1000 --repeats 1 \
       --no-warmup --json "$OUT/bench_grad.json"
-    step 150 sweep python3 scripts/gain_sweep.py --n 4096 --steps 1000 --reps 4 --out /tmp/sweep \
+    step 90 sweep python3 scripts/gain_sweep.py --n 4096 --steps 1000 --reps 4 --out /tmp/sweep \
       --json "$OUT/sweep.json"
-    step 200 tune python3 scripts/tune_gains.py --iters 20 --batch 64 --steps 1000 --eval 64 \
+    step 270 tune python3 scripts/tune_gains.py --iters 10 --batch 64 --steps 1000 --eval 32 \
       --grid 0 --sweep /tmp/sweep --lr 0.3 --out /tmp/tune
     cp /tmp/tune/summary.json "$OUT/tune_summary.json"
     cp /tmp/tune/loss_curve.png "$OUT/tune_loss_curve.png"
