@@ -376,6 +376,7 @@ def _reduced_solve(P, q, C, lo, hi, x0, Z, warm_x, warm_y, settings, eq_rows=(),
     lz = jnp.where(dead, -jnp.inf, lz)
     uz = jnp.where(dead, jnp.inf, uz)
     problem = qpsolve.QP(P=Pz, q=qz, A=Az, l=lz, u=uz)
+    z_prev = Z.T @ (warm_x - x0)  # the previous control step's solution, reduced
     if isinstance(settings, ipm.IPMSettings):
         # Start at the higher level's solution (z = 0), which is feasible for this level.
         zw = jnp.zeros_like(qz)
@@ -386,11 +387,9 @@ def _reduced_solve(P, q, C, lo, hi, x0, Z, warm_x, warm_y, settings, eq_rows=(),
         else:
             # The previous control step's solution centres the fast path's candidate along
             # the level's non-unique directions (see qp.active_set_solve's x_ref).
-            z_ref = Z.T @ (warm_x - x0)
-            sol = _warm_level_solve(settings, eq_rows, batch, problem, warm, warm_y, z_ref)
+            sol = _warm_level_solve(settings, eq_rows, batch, problem, warm, warm_y, z_prev)
     else:
-        zw = Z.T @ (warm_x - x0)
-        warm = qpsolve.QPState(x=zw, z=jnp.clip(Az @ zw, lz, uz), y=warm_y)
+        warm = qpsolve.QPState(x=z_prev, z=jnp.clip(Az @ z_prev, lz, uz), y=warm_y)
         sol = qpsolve.solve(problem, settings, warm)
     return x0 + Z @ sol.x, sol
 
@@ -613,8 +612,10 @@ def _hierarchy(config, terms, levels, bounds, state, L, Minv):
     # null-space threshold as in rhqp. Kept as equality rows there, they became numerically
     # dependent on the null space (singular values ~1e-15, right-hand side inconsistent by
     # level 1's 1e-10 residual) and the interior point's multipliers diverged (|ν| ~ 1e33).
-    lo_low = jnp.where(eq_mask, -jnp.inf, lay.rows_lo)
-    hi_low = jnp.where(eq_mask, jnp.inf, lay.rows_hi)
+    lo_low, hi_low = lay.rows_lo, lay.rows_hi
+    if eq_rows:
+        lo_low = jnp.where(eq_mask, -jnp.inf, lo_low)
+        hi_low = jnp.where(eq_mask, jnp.inf, hi_low)
     for k, rows in enumerate(levels):
         G, c = lay.task(rows)
         C = lay.rows_C

@@ -159,7 +159,6 @@ class Controller:
             out.append(tasks.stack(blocks))
         return out
 
-    @precision.highest
     def control(
         self, terms: Terms, params: Params, state: cascade.CascadeState | None = None
     ) -> tuple[jax.Array, cascade.CascadeInfo, cascade.CascadeState]:

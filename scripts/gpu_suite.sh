@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The GPU benchmarks the README quotes, in the batches one `device` call can hold (≤ 10 min each); at most 8 files per phase land in OUTDIR.
+# The GPU benchmarks the README quotes, in the batches one `device` call can hold (≤ 10 min
+# each); at most 8 files per phase land in OUTDIR.
 #
 #   bash scripts/gpu_suite.sh PHASE OUTDIR
 #
