@@ -6,6 +6,7 @@
 #
 # PHASE: throughput (bench_gpu compacted/plain/float64 + profile_step, issue #6),
 #        grad (bench_grad + gain sweep vs gradient tuning, issue #7),
+#        tune (the gain sweep, then gradient tuning with its held-out evaluation, issue #7),
 #        qp (bench_qp batched on the GPU, issue #3).
 # Every step runs under its own `timeout` so that one slow step still leaves the others' JSON.
 # The GPU machine has no MuJoCo: see ../shared/gpu/README.md (wheels carried in .whl/).
@@ -45,9 +46,18 @@ case "$PHASE" in
     cp /tmp/tune/summary.json "$OUT/tune_summary.json"
     cp /tmp/tune/loss_curve.png "$OUT/tune_loss_curve.png"
     ;;
+  tune)
+    # grad's sweep + tune_gains with room for the held-out evaluation (it did not fit 240 s).
+    step 90 sweep python3 scripts/gain_sweep.py --n 4096 --steps 1000 --reps 4 --out /tmp/sweep \
+      --json "$OUT/sweep.json"
+    step 450 tune python3 scripts/tune_gains.py --iters 12 --batch 64 --steps 1000 --eval 64 \
+      --grid 0 --sweep /tmp/sweep --lr 0.3 --out /tmp/tune
+    cp /tmp/tune/summary.json "$OUT/tune_summary.json"
+    cp /tmp/tune/loss_curve.png "$OUT/tune_loss_curve.png"
+    ;;
   qp)
-    step 500 bench_qp python3 scripts/bench_qp.py --device gpu --dtype float32 --skip-sweep \
-      --refs '' --json "$OUT/bench_qp_gpu.json"
+    step 480 bench_qp python3 scripts/bench_qp.py --device gpu --dtype float32 --skip-sweep \
+      --refs '' --n-solves 2000 --json "$OUT/bench_qp_gpu.json"
     ;;
   *)
     echo "unknown phase $PHASE" >&2
