@@ -67,6 +67,15 @@ class IPMSettings:
         eps_abs, eps_rel: tolerances of the SOLVED status (OSQP's definitions, unscaled).
         eps_prim_inf: tolerance of the primal-infeasibility certificate.
         grad: ``"unrolled"`` or ``"implicit"``.
+        polish: after the iterations, solve the KKT system of the identified active set
+            (row i active where its multiplier exceeds its slack, ``z_i > s_i``) with
+            :func:`hqp_jax.qp.active_set_solve`, centred on the interior point's x, and keep
+            that point when it is certified a KKT point of the whole problem (1e-9 relative in
+            float64, 1e-4 in float32) with KKT residuals no larger than the interior point's:
+            its ~1e-8 becomes round-off where the active set is right, and nothing changes
+            where it is not. Costs one
+            (n + m)² LU. The cascade's levels leave it off (their warm active-set fast path is
+            the same step, from the previous control step's set).
     """
 
     iters: int = 50
@@ -77,8 +86,11 @@ class IPMSettings:
     eps_rel: float = 1e-7
     eps_prim_inf: float = 1e-5
     grad: str = "unrolled"
+    polish: bool = False
 
     def __post_init__(self):
+        if not isinstance(self.polish, bool):
+            raise ValueError(f"IPMSettings.polish must be a bool, got {self.polish!r}")
         if not isinstance(self.iters, int) or isinstance(self.iters, bool) or self.iters < 1:
             raise ValueError(f"IPMSettings.iters must be a Python int >= 1, got {self.iters!r}")
         for name in ("tol", "delta", "eps_prim_inf"):
@@ -235,6 +247,24 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
     x, s_u, s_l, z_u, z_l, nu, _ = lax.fori_loop(0, settings.iters, body, st)
     # Back to the caller's scaling: y = ŷ r / c.
     y = (z_u - z_l + fe * (Sel.T @ nu)) * r / c
+    polished = jnp.zeros((), bool)
+    if settings.polish:
+        # Identified active set: the larger of each complementary pair (s_i, z_i) says whether
+        # row i is at its bound; equality rows are always held.
+        lower = ml_ & (z_l > s_l)
+        upper = mu_ & (z_u > s_u) & ~lower
+        xp, yp, cert = qpmod.active_set_solve(qp, lower | eq, upper, x_ref=x)
+
+        def kkt_error(x_, y_):
+            z_ = jnp.clip(A @ x_, jnp.where(l_fin, l, -jnp.inf), jnp.where(u_fin, u, jnp.inf))
+            pr, du, pt, dt = qpmod._residuals(qp, x_, z_, y_)
+            return jnp.maximum(pr / (1.0 + pt), du / (1.0 + dt))
+
+        # Kept only where it is also the better KKT point: on an ill-conditioned problem the
+        # certificate's 1e-9 can be looser than what the interior point already reached.
+        polished = cert & ok & (kkt_error(xp, yp) <= kkt_error(x, y))
+        x = jnp.where(polished, xp, x)
+        y = jnp.where(polished, yp, y)
     z = jnp.clip(A @ x, jnp.where(l_fin, l, -jnp.inf), jnp.where(u_fin, u, jnp.inf))
     prim, dual, ptol, dtol = qpmod._residuals(qp, x, z, y)
     # float32 cannot resolve residuals below ~1e-6 of the data's scale: its SOLVED test uses
@@ -252,7 +282,7 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
     z = jnp.where(ok, z, warm0.z)
     y = jnp.where(ok, y, warm0.y)
     return QPSolution(x, z, y, jnp.where(ok, prim, 0.0), jnp.where(ok, dual, 0.0),
-                      status.astype(jnp.int32), jnp.zeros((), bool))
+                      status.astype(jnp.int32), polished)
 
 
 def _implicit_fwd(settings, eq_rows, qp, warm):
@@ -282,7 +312,7 @@ def solve(qp: QP, settings: IPMSettings = IPMSettings(), warm: QPState | None = 
             (then every row takes part in the Schur complement).
 
     Returns:
-        :class:`hqp_jax.qp.QPSolution` (``polished`` is always False).
+        :class:`hqp_jax.qp.QPSolution` (``polished``: the active-set polish was accepted).
     """
     eq = None if eq_rows is None else tuple(int(i) for i in eq_rows)
     if settings.grad == "implicit":

@@ -10,6 +10,12 @@ and the torque out::
         tau = rt.step(data)          # data: mujoco.MjData with the measured qpos, qvel
         data.ctrl[:] = robot.ctrl_from_tau(tau)
 
+Run it pinned to one core: call :func:`pin_to_cpu` before the first JAX computation. XLA:CPU
+sizes its thread pool from the CPUs the process may use, and with two or more it hands the
+cascade's ~400 small kernels between threads, which costs more than they compute (measured on
+the 2-core dev box, ``scripts/bench_cpu.py``: rHQP controller p50 495 → 347 µs, p99.9
+1300–1500 → 540–570 µs).
+
 ``params_fn(params, t) -> Params`` (optional) evaluates time-varying references (e.g. the
 tracking splines of :mod:`hqp_jax.scenarios`) *inside* the compiled function, so the per-step
 input stays a single array ``(terms, t)``. New gains / targets / limits are set with
@@ -18,6 +24,7 @@ input stays a single array ``(terms, t)``. New gains / targets / limits are set 
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 
@@ -31,6 +38,32 @@ from hqp_jax import cascade, dynamics
 from hqp_jax.controller import Controller, Params
 
 ParamsFn = Callable[[Params, jax.Array], Params]
+
+
+def pin_to_cpu(cpu: int | None = None) -> int:
+    """Pin the calling thread, and every thread it starts from now on (XLA's thread pools
+    included), to one CPU; returns that CPU.
+
+    Call it before the first JAX computation of the process: XLA:CPU sizes and starts its
+    thread pools when the backend initializes, from the CPUs the process may then use, so one
+    CPU means one thread and no hand-over between kernels. On a real robot pick a core kept
+    free of other work (``isolcpus``); ``None`` takes the highest CPU this process may use.
+
+    Raises:
+        RuntimeError: a JAX backend is already initialized (its pools would keep their threads).
+        ValueError: ``cpu`` is not one this process may use.
+    """
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        raise RuntimeError("pin_to_cpu must run before the first JAX computation: the XLA "
+                           "backend is initialized and its thread pools keep their threads")
+    allowed = sorted(os.sched_getaffinity(0))
+    cpu = allowed[-1] if cpu is None else int(cpu)
+    if cpu not in allowed:
+        raise ValueError(f"CPU {cpu} is not available to this process (allowed: {allowed})")
+    os.sched_setaffinity(0, {cpu})
+    return cpu
 
 
 class StepInfo:

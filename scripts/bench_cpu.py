@@ -91,6 +91,9 @@ def parse_args(argv=None):
                    help="comma-separated reference solvers (hqp_jax.reference.SOLVERS)")
     p.add_argument("--out", default="out/bench_cpu", help="directory of the figures")
     p.add_argument("--json", help="write the results here")
+    p.add_argument("--cpu", type=int, default=None,
+                   help="pin the process to this CPU before JAX starts (default: the highest "
+                        "available, as a real-time loop runs; -1: no pinning)")
     p.add_argument("--quiet-box", action="store_true",
                    help="state in the JSON that no other load ran (else: measured loadavg)")
     a = p.parse_args(argv)
@@ -425,6 +428,9 @@ def table(report: dict) -> str:
 
 def main(argv=None) -> int:
     a = parse_args(argv)
+    from hqp_jax import realtime
+
+    pinned = None if a.cpu == -1 else realtime.pin_to_cpu(a.cpu)
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -433,7 +439,7 @@ def main(argv=None) -> int:
         # rt.solve measures the computation, not just its enqueueing.
         jax.config.update("jax_cpu_enable_async_dispatch", False)
 
-    report: dict = {"machine": machine_info(a.quiet_box),
+    report: dict = {"machine": {**machine_info(a.quiet_box), "pinned_cpu": pinned},
                     "args": {"steps": a.steps, "methods": a.methods, "ref_every": a.ref_every,
                              "duration_s": a.duration,
                              "ref_solvers": a.ref_solvers, "warmup": WARMUP}}

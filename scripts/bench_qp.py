@@ -91,6 +91,11 @@ def parse_args(argv=None):
     p.add_argument("--polish-iters", type=int, default=4, help="ADMMSettings.polish_iters")
     p.add_argument("--no-polish", action="store_true", help="ADMMSettings.polish = False")
     p.add_argument("--unroll", type=int, default=1, help="ADMMSettings.unroll")
+    p.add_argument("--solver", default="admm", choices=("admm", "ipm"),
+                   help="hqp_jax.qp (ADMM) or hqp_jax.ipm (interior point)")
+    p.add_argument("--ipm-iters", type=int, default=50, help="IPMSettings.iters")
+    p.add_argument("--ipm-no-polish", action="store_true",
+                   help="IPMSettings.polish = False (default: the active-set polish on)")
     p.add_argument("--sweep", default="25,50,100,200,400,800",
                    help="ADMM budgets of the iteration sweep (comma-separated)")
     p.add_argument("--batches", default=None,
@@ -343,6 +348,16 @@ def _quiet_stdout():
         os.close(saved)
 
 
+def solve_any(qp, settings, warm=None):
+    """``hqp_jax.qp.solve`` or ``hqp_jax.ipm.solve``, by the type of ``settings`` (static)."""
+    from hqp_jax import ipm
+    from hqp_jax import qp as qpmod
+
+    if isinstance(settings, ipm.IPMSettings):
+        return ipm.solve(qp, settings, warm)
+    return qpmod.solve(qp, settings, warm)
+
+
 def latency(kinds: dict, settings, dtype, dev, n_solves: int, refs, warmup: int = 20) -> dict:
     import jax
 
@@ -360,7 +375,7 @@ def latency(kinds: dict, settings, dtype, dev, n_solves: int, refs, warmup: int 
         if shape not in compiled:
             t0 = time.perf_counter()
             compiled[shape] = (
-                jax.jit(qpmod.solve, static_argnums=1).lower(qps[0], settings).compile(),
+                jax.jit(solve_any, static_argnums=1).lower(qps[0], settings).compile(),
                 time.perf_counter() - t0,
             )
         fn, t_compile = compiled[shape]
@@ -464,8 +479,6 @@ def throughput(kind: str, probs: list[dict], settings, dtype, dev, batches, chun
                limit_s: float) -> list[dict]:
     import jax
 
-    from hqp_jax import qp as qpmod
-
     shape = kind_shape(probs)
     pp = padded(probs, shape)
     fns: dict = {}
@@ -477,7 +490,7 @@ def throughput(kind: str, probs: list[dict], settings, dtype, dev, batches, chun
             if c not in fns:
                 ex = _stack_qp(pp[:1] * c, dtype, dev)
                 t0 = time.perf_counter()
-                fns[c] = (jax.jit(jax.vmap(lambda q: qpmod.solve(q, settings)))
+                fns[c] = (jax.jit(jax.vmap(lambda q: solve_any(q, settings)))
                           .lower(ex).compile(), time.perf_counter() - t0)
             fn, t_compile = fns[c]
             chunks = [_stack_qp([pp[(j * c + i) % len(pp)] for i in range(c)], dtype, dev)
@@ -522,8 +535,13 @@ def print_report(out: dict) -> None:
           f"[{mi['device_kind']}], jax {mi['jax_version']}, {out['config']['dtype']}, "
           f"load avg {mi['load_avg']}")
     s = out["config"]["settings"]
-    print(f"settings: iters={s['iters']} rho={s['rho']} ruiz={s['ruiz_iters']} "
-          f"polish={s['polish']} rounds={s['polish_rounds']} polish_iters={s['polish_iters']}")
+    if out["config"].get("solver") == "ipm":
+        print(f"settings: interior point, iters={s['iters']} tol={s['tol']} "
+              f"polish={s['polish']}")
+    else:
+        print(f"settings: ADMM, iters={s['iters']} rho={s['rho']} ruiz={s['ruiz_iters']} "
+              f"polish={s['polish']} rounds={s['polish_rounds']} "
+              f"polish_iters={s['polish_iters']}")
     refs = out["config"]["refs"]
     print("\nsingle-problem latency [us] median / p99 (ours also max); accuracy of ours vs "
           "daqp (proxsuite where daqp failed)")
@@ -575,13 +593,21 @@ def main(argv=None) -> int:
 
     if a.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
+    from hqp_jax import ipm
     from hqp_jax import qp as qpmod
 
     dev = jax.devices(a.device)[0]
     dtype = np.float64 if a.dtype == "float64" else np.float32
-    settings = qpmod.ADMMSettings(iters=a.iters, rho=a.rho, ruiz_iters=a.ruiz,
-                                  polish=not a.no_polish, polish_rounds=a.polish_rounds,
-                                  polish_iters=a.polish_iters, unroll=a.unroll)
+    if a.solver == "ipm":
+        settings = ipm.IPMSettings(iters=a.ipm_iters, polish=not a.ipm_no_polish)
+        if not a.skip_sweep:
+            print("[bench_qp] the iteration sweep is ADMM's: skipped for --solver ipm",
+                  flush=True)
+            a.skip_sweep = True
+    else:
+        settings = qpmod.ADMMSettings(iters=a.iters, rho=a.rho, ruiz_iters=a.ruiz,
+                                      polish=not a.no_polish, polish_rounds=a.polish_rounds,
+                                      polish_iters=a.polish_iters, unroll=a.unroll)
     print(f"[bench_qp] device {dev} ({getattr(dev, 'device_kind', '')}), {a.dtype}, "
           f"source {a.source}", flush=True)
 
@@ -603,7 +629,8 @@ def main(argv=None) -> int:
         machine=machine_info(dev),
         config=dict(
             argv=sys.argv[1:] if argv is None else list(argv), source=a.source,
-            dtype=a.dtype, device=a.device, n_solves=a.n_solves, sweep=a.sweep,
+            dtype=a.dtype, device=a.device, solver=a.solver, n_solves=a.n_solves,
+            sweep=a.sweep,
             batches=a.batches, chunk=a.chunk, refs=a.refs, quick=a.quick,
             settings={k: getattr(settings, k) for k in settings.__dataclass_fields__},
         ),

@@ -104,6 +104,32 @@ def test_corpus_against_exact(corpus, dtype):
 
 
 @pytest.mark.timeout(300)
+def test_ipm_polished_corpus_against_exact(corpus):
+    """The interior point (50 iterations) with its active-set polish on the 500-QP corpus,
+    float64, against DAQP (relative 2-norm error): measured 99.0 % within 1e-6 (issue #3's
+    target 99 %; asserted >= 98.5 % so that one problem's round-off on another CPU does not
+    flip it). The misses: two degenerate problems on which the exact solvers themselves
+    disagree (Clarabel vs DAQP 3e-5, 2.5e-4) and interior points stopped at a ~2e-6 dual
+    residual whose active set the polish could not certify. Every accepted polish is within
+    1e-6 of DAQP (measured 1.2e-7) and the polish is taken on >= 50 % (measured 66 %: it is
+    refused where the interior point's own KKT error is already smaller)."""
+    from hqp_jax import ipm
+
+    C, refs = corpus
+    n = max(p["q"].shape[0] for p in C)
+    m = max(p["l"].shape[0] for p in C)
+    Cp = [qp_corpus.pad(p, n, m) for p in C]
+    Q = qp.QP(*(jnp.asarray(np.stack([c[k] for c in Cp]), jnp.float64) for k in FIELDS))
+    sol = jax.jit(jax.vmap(lambda Q: ipm.solve(Q, ipm.IPMSettings(polish=True))))(Q)
+    err = np.array([_rel(sol.x[i, : len(r[0])], r[0]) for i, r in enumerate(refs)])
+    pol = np.asarray(sol.polished)
+    _report(C, err, np.asarray(sol.status), 1e-6, "ipm + polish")
+    assert np.all(np.isfinite(np.asarray(sol.x)))
+    assert np.mean(err <= 1e-6) >= 0.985, np.mean(err <= 1e-6)
+    assert np.mean(pol) >= 0.5 and np.all(err[pol] <= 1e-6), (np.mean(pol), err[pol].max())
+
+
+@pytest.mark.timeout(300)
 def test_more_iterations_reach_exact(corpus):
     """With a large budget (iters=2000) the random kind and most of rhqp level 1 reach 1e-6."""
     C, refs = corpus
