@@ -56,8 +56,10 @@ case "$PHASE" in
     cp /tmp/tune/loss_curve.png "$OUT/tune_loss_curve.png"
     ;;
   qp)
-    step 480 bench_qp python3 scripts/bench_qp.py --device gpu --dtype float32 --skip-sweep \
-      --refs '' --n-solves 2000 --json "$OUT/bench_qp_gpu.json"
+    step 270 bench_qp_admm python3 scripts/bench_qp.py --device gpu --dtype float32 --skip-sweep \
+      --refs '' --n-solves 2000 --json "$OUT/bench_qp_gpu_admm.json"
+    step 270 bench_qp_ipm python3 scripts/bench_qp.py --device gpu --dtype float32 --solver ipm \
+      --refs '' --n-solves 1000 --json "$OUT/bench_qp_gpu_ipm.json"
     ;;
   *)
     echo "unknown phase $PHASE" >&2
