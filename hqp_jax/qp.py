@@ -255,8 +255,13 @@ def _ruiz(P, q, A, iters):
     D = jnp.ones(n, dtype)
     E = jnp.ones(m, dtype)
     c = jnp.ones((), dtype)
-    Ps, qs, As = P, q, A
-    for _ in range(iters):
+    if iters <= 0:
+        return D, E, c
+
+    # One pass per loop iteration (lax.fori_loop): the same operations as a Python loop, but
+    # compiled once instead of ``iters`` times over (fewer kernels on the CPU).
+    def one_pass(_, st):
+        Ps, qs, As, D, E, c = st
         col = jnp.maximum(jnp.max(jnp.abs(Ps), axis=0), jnp.max(jnp.abs(As), axis=0, initial=0.0))
         row = jnp.max(jnp.abs(As), axis=1, initial=0.0)
         dD = 1.0 / jnp.sqrt(_clip_scale(col))
@@ -267,7 +272,9 @@ def _ruiz(P, q, A, iters):
         D, E = D * dD, E * dE
         gamma = jnp.maximum(jnp.mean(jnp.max(jnp.abs(Ps), axis=0)), _inf_norm(qs))
         gamma = 1.0 / _clip_scale(gamma)
-        Ps, qs, c = gamma * Ps, gamma * qs, gamma * c
+        return gamma * Ps, gamma * qs, As, D, E, gamma * c
+
+    _, _, _, D, E, c = lax.fori_loop(0, iters, one_pass, (P, q, A, D, E, c))
     return D, E, c
 
 
@@ -368,13 +375,16 @@ def _from_scaled(f: Factorization, s: QPState) -> QPState:
 def _iterate_scaled(f: Factorization, s: QPState, settings: ADMMSettings, iters: int) -> QPState:
     if iters <= 0:
         return s
-    return lax.fori_loop(
-        0,
-        iters,
-        lambda _, st: _step(f, st, settings.alpha),
-        s,
-        unroll=min(settings.unroll, iters),
-    )
+    # The loop carries one vector (x, z, y) stacked: the same arithmetic as _step, with fewer
+    # kernels per iteration on the CPU (~100 fewer per solve, measured).
+    n, m = s.x.shape[0], s.z.shape[0]
+
+    def body(_, v):
+        st = _step(f, QPState(v[:n], v[n:n + m], v[n + m:]), settings.alpha)
+        return jnp.concatenate(st)
+
+    v = lax.fori_loop(0, iters, body, jnp.concatenate(s), unroll=min(settings.unroll, iters))
+    return QPState(v[:n], v[n:n + m], v[n + m:])
 
 
 @precision.highest
