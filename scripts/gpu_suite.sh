@@ -7,7 +7,8 @@
 # PHASE: throughput (bench_gpu compacted/plain/float64 + profile_step, issue #6),
 #        grad (bench_grad + gain sweep vs gradient tuning, issue #7),
 #        tune (the gain sweep, then gradient tuning with its held-out evaluation, issue #7),
-#        qp (bench_qp batched on the GPU, issue #3).
+#        qp (bench_qp batched on the GPU, issue #3),
+#        short (sweep + a shorter tuning run + ADMM throughput, for one call).
 # Every step runs under its own `timeout` so that one slow step still leaves the others' JSON.
 # The GPU machine has no MuJoCo: see ../shared/gpu/README.md (wheels carried in .whl/).
 set -uo pipefail
@@ -54,6 +55,19 @@ case "$PHASE" in
       --grid 0 --sweep /tmp/sweep --lr 0.3 --out /tmp/tune
     cp /tmp/tune/summary.json "$OUT/tune_summary.json"
     cp /tmp/tune/loss_curve.png "$OUT/tune_loss_curve.png"
+    ;;
+  short)
+    # One ≤ 10 min call when device time is short: the sweep, a shorter tuning run with its
+    # held-out evaluation, and the batched ADMM throughput on two corpus kinds.
+    step 90 sweep python3 scripts/gain_sweep.py --n 4096 --steps 1000 --reps 4 --out /tmp/sweep \
+      --json "$OUT/sweep.json"
+    step 300 tune python3 scripts/tune_gains.py --iters 8 --batch 64 --steps 1000 --eval 32 \
+      --grid 0 --sweep /tmp/sweep --lr 0.3 --out /tmp/tune
+    cp /tmp/tune/summary.json "$OUT/tune_summary.json"
+    cp /tmp/tune/loss_curve.png "$OUT/tune_loss_curve.png"
+    step 180 bench_qp_admm python3 scripts/bench_qp.py --device gpu --dtype float32 --skip-sweep \
+      --source corpus --kinds rhqp_level1,hqp_level1 --n-solves 300 --refs '' \
+      --batches 1,256,4096,65536 --json "$OUT/bench_qp_gpu_admm.json"
     ;;
   qp)
     step 270 bench_qp_admm python3 scripts/bench_qp.py --device gpu --dtype float32 --skip-sweep \
