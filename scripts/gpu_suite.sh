@@ -57,17 +57,17 @@ case "$PHASE" in
     cp /tmp/tune/loss_curve.png "$OUT/tune_loss_curve.png"
     ;;
   short)
-    # One ≤ 10 min call when device time is short: the sweep, a shorter tuning run with its
-    # held-out evaluation, and the batched ADMM throughput on two corpus kinds.
-    step 90 sweep python3 scripts/gain_sweep.py --n 4096 --steps 1000 --reps 4 --out /tmp/sweep \
+    # One call of < 8 min when device time is short: the sweep, a 6-iteration tuning run with
+    # its held-out evaluation, and the batched ADMM throughput on two corpus kinds.
+    step 80 sweep python3 scripts/gain_sweep.py --n 4096 --steps 1000 --reps 4 --out /tmp/sweep \
       --json "$OUT/sweep.json"
-    step 300 tune python3 scripts/tune_gains.py --iters 8 --batch 64 --steps 1000 --eval 32 \
+    step 270 tune python3 scripts/tune_gains.py --iters 6 --batch 64 --steps 1000 --eval 32 \
       --grid 0 --sweep /tmp/sweep --lr 0.3 --out /tmp/tune
     cp /tmp/tune/summary.json "$OUT/tune_summary.json"
     cp /tmp/tune/loss_curve.png "$OUT/tune_loss_curve.png"
-    step 180 bench_qp_admm python3 scripts/bench_qp.py --device gpu --dtype float32 --skip-sweep \
-      --source corpus --kinds rhqp_level1,hqp_level1 --n-solves 300 --refs '' \
-      --batches 1,256,4096,65536 --json "$OUT/bench_qp_gpu_admm.json"
+    step 110 bench_qp_admm python3 scripts/bench_qp.py --device gpu --dtype float32 --skip-sweep \
+      --source corpus --kinds rhqp_level1,hqp_level1 --n-solves 100 --refs '' \
+      --batches 1,4096,65536 --json "$OUT/bench_qp_gpu_admm.json"
     ;;
   qp)
     step 270 bench_qp_admm python3 scripts/bench_qp.py --device gpu --dtype float32 --skip-sweep \
