@@ -57,12 +57,13 @@ case "$PHASE" in
     cp /tmp/tune/loss_curve.png "$OUT/tune_loss_curve.png"
     ;;
   short)
-    # One call of < 8 min when device time is short: the sweep, a 6-iteration tuning run with
-    # its held-out evaluation, and the batched ADMM throughput on two corpus kinds.
+    # One call of < 8 min when device time is short: the sweep, a 6-iteration tuning run (Adam lr
+    # 0.6: the CPU run at 0.3 needed ~11 iterations to reach the box's corner) with its held-out
+    # evaluation, and the batched ADMM throughput on two corpus kinds.
     step 80 sweep python3 scripts/gain_sweep.py --n 4096 --steps 1000 --reps 4 --out /tmp/sweep \
       --json "$OUT/sweep.json"
     step 270 tune python3 scripts/tune_gains.py --iters 6 --batch 64 --steps 1000 --eval 32 \
-      --grid 0 --sweep /tmp/sweep --lr 0.3 --out /tmp/tune
+      --grid 0 --sweep /tmp/sweep --lr 0.6 --out /tmp/tune
     cp /tmp/tune/summary.json "$OUT/tune_summary.json"
     cp /tmp/tune/loss_curve.png "$OUT/tune_loss_curve.png"
     step 110 bench_qp_admm python3 scripts/bench_qp.py --device gpu --dtype float32 --skip-sweep \
