@@ -411,7 +411,9 @@ def _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y, z_ref):
                                   jnp.asarray(qpsolve.SOLVED, jnp.int32), jnp.asarray(True))
 
     def full(pr, w):
-        return ipm.solve(pr, settings, w, eq_rows=eq_rows)
+        # ``polished`` marks the fast path's certified answer (LevelInfo.fast), not the
+        # interior point's own polish.
+        return ipm.solve(pr, settings, w, eq_rows=eq_rows)._replace(polished=jnp.asarray(False))
 
     axis, capacity = batch
     if axis is None:

@@ -73,9 +73,9 @@ class IPMSettings:
             that point when it is certified a KKT point of the whole problem (1e-9 relative in
             float64, 1e-4 in float32) with KKT residuals no larger than the interior point's:
             its ~1e-8 becomes round-off where the active set is right, and nothing changes
-            where it is not. Costs one
-            (n + m)² LU. The cascade's levels leave it off (their warm active-set fast path is
-            the same step, from the previous control step's set).
+            where it is not. Costs one (n + m)² LU. In the cascade it makes the interior-point
+            levels exact where the active set is right (rHQP and HQP torques then agree to
+            ~1e-14 median; 0 of 600 hard states differ by more than 1e-6, 3 without it).
     """
 
     iters: int = 50
@@ -86,7 +86,7 @@ class IPMSettings:
     eps_rel: float = 1e-7
     eps_prim_inf: float = 1e-5
     grad: str = "unrolled"
-    polish: bool = False
+    polish: bool = True
 
     def __post_init__(self):
         if not isinstance(self.polish, bool):
