@@ -111,9 +111,10 @@ def test_rhqp_equals_hqp_on_200_states_with_active_bounds(states):
     infeasible in about half (measured: max 6.3e-8, median 1.2e-11). Two states (162, 190)
     differed by 2e-3 / 2e-2 until hqp's dynamics rows were handed to the lower levels as pins
     and rows dead on the null space were dropped (``cascade._hierarchy``,
-    ``cascade._reduced_solve``). On other seeds (10, 20, 30) 597 of 600 states agree; the
-    other 3 at 1.3e-6…2.4e-6, where one formulation's level 1 stops at |w₁| ~ 1e-6 of an
-    exactly feasible task (the interior point's tolerance is on the objective ½|w|²)."""
+    ``cascade._reduced_solve``). On other seeds (10, 20, 30) 597 of 600 states agreed, the
+    other 3 at 1.3e-6…2.4e-6 (one formulation's level 1 stopped at |w₁| ~ 1e-6 of an exactly
+    feasible task), until the interior point's active-set polish (``IPMSettings.polish``):
+    now 600 of 600, max 3.7e-7, median 1e-14."""
     params = random_params(BASE, states, seed=1)
     out = {}
     for f in ("rhqp", "hqp"):
