@@ -66,9 +66,9 @@ case "$PHASE" in
       --grid 0 --sweep /tmp/sweep --lr 0.6 --out /tmp/tune
     cp /tmp/tune/summary.json "$OUT/tune_summary.json"
     cp /tmp/tune/loss_curve.png "$OUT/tune_loss_curve.png"
-    step 110 bench_qp_admm python3 scripts/bench_qp.py --device gpu --dtype float32 --skip-sweep \
-      --source corpus --kinds rhqp_level1,hqp_level1 --n-solves 100 --refs '' \
-      --batches 1,4096,65536 --json "$OUT/bench_qp_gpu_admm.json"
+    [ "${SHORT_QP:-1}" = 1 ] && step 110 bench_qp_admm python3 scripts/bench_qp.py --device gpu \
+      --dtype float32 --skip-sweep --source corpus --kinds rhqp_level1,hqp_level1 --n-solves 100 \
+      --refs '' --batches 1,4096,65536 --json "$OUT/bench_qp_gpu_admm.json"
     ;;
   qp)
     step 270 bench_qp_admm python3 scripts/bench_qp.py --device gpu --dtype float32 --skip-sweep \
