@@ -27,6 +27,16 @@ step() {  # step SECONDS NAME CMD...
 # The sweep's best row joins the held-out evaluation only when the sweep finished (on an H100
 # it took ~85 s, 2026-12-14: a shorter limit left no results.csv and tune_gains stopped there).
 sweep_arg() { [ -f /tmp/sweep/results.csv ] && echo "--sweep /tmp/sweep"; }
+# sweep_then_tune TUNE_SECONDS ITERS EVAL LR: the default gain sweep (4096 x 4 poses, 1000
+# steps), then tune_gains from the paper's gains scored against it on EVAL held-out tasks.
+sweep_then_tune() {
+  step 120 sweep python3 scripts/gain_sweep.py --n 4096 --steps 1000 --reps 4 --out /tmp/sweep \
+    --json "$OUT/sweep.json"
+  step "$1" tune python3 scripts/tune_gains.py --iters "$2" --batch 64 --steps 1000 --eval "$3" \
+    --grid 0 $(sweep_arg) --lr "$4" --out /tmp/tune
+  cp /tmp/tune/summary.json "$OUT/tune_summary.json"
+  cp /tmp/tune/loss_curve.png "$OUT/tune_loss_curve.png"
+}
 case "$PHASE" in
   throughput)
     step 240 bench_gpu_f32 python3 scripts/bench_gpu.py --batches 4096,16384,65536 --steps 100 \
@@ -43,35 +53,22 @@ case "$PHASE" in
     # tune_gains 110 s compile + 9 s per iteration + the held-out evaluation.
     step 180 bench_grad python3 scripts/bench_grad.py --batches 1024 --steps 1000 --repeats 1 \
       --no-warmup --json "$OUT/bench_grad.json"
-    step 120 sweep python3 scripts/gain_sweep.py --n 4096 --steps 1000 --reps 4 --out /tmp/sweep \
-      --json "$OUT/sweep.json"
-    step 270 tune python3 scripts/tune_gains.py --iters 10 --batch 64 --steps 1000 --eval 32 \
-      --grid 0 $(sweep_arg) --lr 0.3 --out /tmp/tune
-    cp /tmp/tune/summary.json "$OUT/tune_summary.json"
-    cp /tmp/tune/loss_curve.png "$OUT/tune_loss_curve.png"
+    sweep_then_tune 270 10 32 0.3
     ;;
   tune)
     # grad's sweep + tune_gains with room for the held-out evaluation (it did not fit 240 s).
-    step 120 sweep python3 scripts/gain_sweep.py --n 4096 --steps 1000 --reps 4 --out /tmp/sweep \
-      --json "$OUT/sweep.json"
-    step 450 tune python3 scripts/tune_gains.py --iters 12 --batch 64 --steps 1000 --eval 64 \
-      --grid 0 $(sweep_arg) --lr 0.3 --out /tmp/tune
-    cp /tmp/tune/summary.json "$OUT/tune_summary.json"
-    cp /tmp/tune/loss_curve.png "$OUT/tune_loss_curve.png"
+    sweep_then_tune 450 12 64 0.3
     ;;
   short)
     # One call of < 8.5 min when device time is short: the sweep, a 6-iteration tuning run (Adam lr
     # 0.6: the CPU run at 0.3 needed ~11 iterations to reach the box's corner) with its held-out
     # evaluation, and the batched ADMM throughput on two corpus kinds.
-    step 120 sweep python3 scripts/gain_sweep.py --n 4096 --steps 1000 --reps 4 --out /tmp/sweep \
-      --json "$OUT/sweep.json"
-    step 270 tune python3 scripts/tune_gains.py --iters 6 --batch 64 --steps 1000 --eval 32 \
-      --grid 0 $(sweep_arg) --lr 0.6 --out /tmp/tune
-    cp /tmp/tune/summary.json "$OUT/tune_summary.json"
-    cp /tmp/tune/loss_curve.png "$OUT/tune_loss_curve.png"
-    [ "${SHORT_QP:-1}" = 1 ] && step 110 bench_qp_admm python3 scripts/bench_qp.py --device gpu \
-      --dtype float32 --skip-sweep --source corpus --kinds rhqp_level1,hqp_level1 --n-solves 100 \
-      --refs '' --batches 1,4096,65536 --json "$OUT/bench_qp_gpu_admm.json"
+    sweep_then_tune 270 6 32 0.6
+    if [ "${SHORT_QP:-1}" = 1 ]; then
+      step 110 bench_qp_admm python3 scripts/bench_qp.py --device gpu --dtype float32 \
+        --skip-sweep --source corpus --kinds rhqp_level1,hqp_level1 --n-solves 100 --refs '' \
+        --batches 1,4096,65536 --json "$OUT/bench_qp_gpu_admm.json"
+    fi
     ;;
   qp)
     step 270 bench_qp_admm python3 scripts/bench_qp.py --device gpu --dtype float32 --skip-sweep \
