@@ -247,6 +247,14 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
     x, s_u, s_l, z_u, z_l, nu, _ = lax.fori_loop(0, settings.iters, body, st)
     # Back to the caller's scaling: y = ŷ r / c.
     y = (z_u - z_l + fe * (Sel.T @ nu)) * r / c
+    box = (jnp.where(l_fin, l, -jnp.inf), jnp.where(u_fin, u, jnp.inf))
+
+    def point(x_, y_):
+        """(x, z, y, prim, dual, prim_tol, dual_tol) of a candidate."""
+        z_ = jnp.clip(A @ x_, *box)
+        return (x_, z_, y_, *qpmod._residuals(qp, x_, z_, y_))
+
+    cand = point(x, y)
     polished = jnp.zeros((), bool)
     if settings.polish:
         # Identified active set: the larger of each complementary pair (s_i, z_i) says whether
@@ -254,19 +262,16 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
         lower = ml_ & (z_l > s_l)
         upper = mu_ & (z_u > s_u) & ~lower
         xp, yp, cert = qpmod.active_set_solve(qp, lower | eq, upper, x_ref=x)
+        pol = point(xp, yp)
 
-        def kkt_error(x_, y_):
-            z_ = jnp.clip(A @ x_, jnp.where(l_fin, l, -jnp.inf), jnp.where(u_fin, u, jnp.inf))
-            pr, du, pt, dt = qpmod._residuals(qp, x_, z_, y_)
-            return jnp.maximum(pr / (1.0 + pt), du / (1.0 + dt))
+        def kkt_error(c_):
+            return jnp.maximum(c_[3] / (1.0 + c_[5]), c_[4] / (1.0 + c_[6]))
 
         # Kept only where it is also the better KKT point: on an ill-conditioned problem the
         # certificate's 1e-9 can be looser than what the interior point already reached.
-        polished = cert & ok & (kkt_error(xp, yp) <= kkt_error(x, y))
-        x = jnp.where(polished, xp, x)
-        y = jnp.where(polished, yp, y)
-    z = jnp.clip(A @ x, jnp.where(l_fin, l, -jnp.inf), jnp.where(u_fin, u, jnp.inf))
-    prim, dual, ptol, dtol = qpmod._residuals(qp, x, z, y)
+        polished = cert & ok & (kkt_error(pol) <= kkt_error(cand))
+        cand = tuple(jnp.where(polished, a, b) for a, b in zip(pol, cand, strict=True))
+    x, z, y, prim, dual, ptol, dtol = cand
     # float32 cannot resolve residuals below ~1e-6 of the data's scale: its SOLVED test uses
     # tolerances of at least 1e-5 (float64 keeps the settings as given).
     e_abs = settings.eps_abs if f64 else max(settings.eps_abs, 1e-5)
