@@ -119,8 +119,13 @@ def test_ipm_polished_corpus_against_exact(corpus):
     n = max(p["q"].shape[0] for p in C)
     m = max(p["l"].shape[0] for p in C)
     Cp = [qp_corpus.pad(p, n, m) for p in C]
-    Q = qp.QP(*(jnp.asarray(np.stack([c[k] for c in Cp]), jnp.float64) for k in FIELDS))
-    sol = jax.jit(jax.vmap(lambda Q: ipm.solve(Q, ipm.IPMSettings(polish=True))))(Q)
+    # One jitted single-instance solve per problem, not a vmapped batch: a batch of the
+    # interior point (LAPACK calls inside its fixed-iteration loop) deadlocked XLA:CPU's
+    # 2-thread pool once in a fresh-clone CI run (DESIGN §5; the same as tests/test_cascade).
+    solve = jax.jit(lambda Q: ipm.solve(Q, ipm.IPMSettings(polish=True)))
+    sols = [jax.tree.map(np.asarray, solve(qp.QP(*(jnp.asarray(c[k], jnp.float64)
+                                                      for k in FIELDS)))) for c in Cp]
+    sol = jax.tree.map(lambda *a: np.stack(a), *sols)
     err = np.array([_rel(sol.x[i, : len(r[0])], r[0]) for i, r in enumerate(refs)])
     pol = np.asarray(sol.polished)
     _report(C, err, np.asarray(sol.status), 1e-6, "ipm + polish")
