@@ -10,7 +10,9 @@
 #        qp (bench_qp batched on the GPU, issue #3),
 #        short (sweep + a shorter tuning run + ADMM throughput, for one call).
 # Every step runs under its own `timeout` so that one slow step still leaves the others' JSON.
-# The GPU machine has no MuJoCo: see ../shared/gpu/README.md (wheels carried in .whl/).
+# The GPU machine has no MuJoCo: see ../shared/gpu/README.md (wheels carried in .whl/). bench_qp's
+# corpus is built with daqp, which it lacks too: `pip download --no-deps --only-binary=:all:
+# --python-version 3.12 --platform manylinux_2_28_x86_64 -d .whl daqp` before the qp / short phases.
 set -uo pipefail
 PHASE="$1"
 OUT="$2"
