@@ -114,14 +114,9 @@ def stats_us(ns) -> dict:
 def machine_info(quiet_box: bool) -> dict:
     import jax
 
-    cpu = platform.processor() or "unknown"
-    try:
-        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    from hqp_jax.machine import cpu_model
+
+    cpu = cpu_model()
     note = ("2-core dev box, other load absent" if quiet_box
             else f"loadavg (1, 5, 15 min) = {os.getloadavg()}")
     return {"cpu": cpu, "cores": os.cpu_count(), "note": note, "platform": platform.platform(),

@@ -146,15 +146,9 @@ def parse_args(argv=None):
 def machine_info(dev) -> dict:
     import jax
 
-    cpu = "unknown"
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
+    from hqp_jax.machine import cpu_model
+
+    cpu = cpu_model()
     versions = {}
     for pkg in ("jax", "jaxlib", "numpy", "proxsuite", "daqp", "clarabel", "osqp", "mujoco"):
         try:

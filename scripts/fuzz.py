@@ -102,14 +102,9 @@ def machine() -> dict:
     import jax
     import mujoco
 
-    cpu = platform.processor()
-    try:
-        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    from hqp_jax.machine import cpu_model
+
+    cpu = cpu_model()
     return dict(host=platform.node(), platform=platform.platform(), cpu=cpu,
                 cpu_count=os.cpu_count(), load_avg=list(os.getloadavg()), nice=os.nice(0),
                 python=platform.python_version(), jax=jax.__version__, mujoco=mujoco.__version__,

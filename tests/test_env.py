@@ -36,7 +36,7 @@ needs_brax = pytest.mark.skipif(not HAS_BRAX, reason="brax (the [rl] extra) is n
 
 def _subprocess_env():
     env = dict(os.environ)
-    env["XLA_FLAGS"] = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+    env["XLA_FLAGS"] = "--xla_cpu_multi_thread_eigen=false"
     env["PYTHONUNBUFFERED"] = "1"
     return env
 
