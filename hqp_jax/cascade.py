@@ -101,6 +101,13 @@ class CascadeConfig:
             (none when every env certified). Same result per env as without it; needs the
             axis bound (calling it outside such a ``vmap`` is a trace-time error).
         fallback_capacity: envs per interior-point round, as a fraction of the batch (0, 1].
+        fallback: with ``warm_active_set``, run the interior point where a level's warm
+            candidate is not certified (default). ``False`` returns the candidate as it is
+            (status ``MAX_ITER``, ``LevelInfo.fast`` False) and compiles no ``lax.cond``: the
+            first stage of :class:`hqp_jax.realtime.RealtimeController`, which reruns the full
+            cascade on the rare steps where a level was not certified (the conditionals cost
+            ~60 µs of a ~340 µs CPU step even when their fallback never runs). Use it only
+            where the caller checks ``LevelInfo.fast`` the same way.
         rank_tol: eigenvalue threshold (relative to the largest) of the row-normalized Gram
             matrix below which a direction counts as free (null space).
         freeze_tol: a bound row is frozen for lower levels when its multiplier exceeds
@@ -120,6 +127,7 @@ class CascadeConfig:
     warm_active_set: bool = True
     batch_axis: str | None = None
     fallback_capacity: float = 1 / 16
+    fallback: bool = True
     rank_tol: float = 1e-11
     freeze_tol: float = 1e-7
     active_tol: float = 1e-6
@@ -147,6 +155,12 @@ class CascadeConfig:
         if not 0.0 < self.fallback_capacity <= 1.0:
             raise ValueError(
                 f"fallback_capacity must lie in (0, 1], got {self.fallback_capacity!r}")
+        if not self.fallback and not (
+                self.warm_active_set and isinstance(self.qp, ipm.IPMSettings)
+                and isinstance(self.reg_qp or self.qp, ipm.IPMSettings)):
+            raise ValueError("fallback=False needs warm_active_set=True and interior-point "
+                             "settings for every level (it drops the interior point's fallback "
+                             "behind the warm active-set candidate)")
         for name in ("rank_tol", "freeze_tol", "active_tol", "clip_tol", "fallback_damping"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -351,11 +365,11 @@ def _null_basis_normalized_jvp(rank_tol, primals, tangents):
 
 
 def _reduced_solve(P, q, C, lo, hi, x0, Z, warm_x, warm_y, settings, eq_rows=(), fast=False,
-                   batch=(None, 1.0)):
+                   batch=(None, 1.0, True)):
     """Solve min ½xᵀPx + qᵀx s.t. lo ≤ C x ≤ hi over x = x0 + Z z; returns (x, sol).
 
     ``eq_rows`` (static) are the equality rows (the dynamics rows of hqp); ``batch`` (static)
-    is ``(batch_axis, fallback_capacity)`` of the fast path."""
+    is ``(batch_axis, fallback_capacity, fallback)`` of the fast path."""
     Pz = Z.T @ P @ Z
     Pz = 0.5 * (Pz + Pz.T)
     qz = Z.T @ (P @ x0 + q)
@@ -399,7 +413,9 @@ def _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y, z_ref):
     non-zero multiplier), solved exactly and certified by the KKT conditions; the interior
     point runs only when the certificate fails (``lax.cond``: on a single instance only the
     taken branch runs; under a plain vmap both do and the result is selected; under a vmap
-    over the named ``batch`` axis only the failed envs, see :func:`_compacted_fallback`)."""
+    over the named ``batch`` axis only the failed envs, see :func:`_compacted_fallback`).
+    With ``fallback`` False (``batch[2]``) the candidate is returned whether certified or not
+    (``polished`` = certified, status ``MAX_ITER`` when not)."""
     f64 = jnp.finfo(problem.q.dtype).bits >= 64
     thr = (1e-9 if f64 else 1e-4) * (1.0 + jnp.max(jnp.abs(warm_y)))
     zc, yc, ok = qpsolve.active_set_solve(problem, warm_y < -thr, warm_y > thr, x_ref=z_ref)
@@ -415,7 +431,10 @@ def _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y, z_ref):
         # interior point's own polish.
         return ipm.solve(pr, settings, w, eq_rows=eq_rows)._replace(polished=jnp.asarray(False))
 
-    axis, capacity = batch
+    axis, capacity, fallback = batch
+    if not fallback:
+        status = jnp.where(ok, qpsolve.SOLVED, qpsolve.MAX_ITER).astype(jnp.int32)
+        return fast_sol()._replace(status=status, polished=ok)
     if axis is None:
         return jax.lax.cond(ok, fast_sol, lambda: full(problem, warm))
     slow = _compacted_fallback(full, axis, capacity, ok, (problem, warm))
@@ -608,7 +627,7 @@ def _hierarchy(config, terms, levels, bounds, state, L, Minv):
     infos, xs, ys = [], [], []
     eq_mask = jnp.asarray(lay.rows_eq)
     eq_rows = tuple(i for i, e in enumerate(lay.rows_eq) if e)
-    batch = (config.batch_axis, config.fallback_capacity)
+    batch = (config.batch_axis, config.fallback_capacity, config.fallback)
     # hqp's dynamics rows are equality rows of level 1 only; below, they join the pins like
     # every achieved task value, so their rank in the reduced space is decided by the same
     # null-space threshold as in rhqp. Kept as equality rows there, they became numerically

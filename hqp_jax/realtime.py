@@ -16,6 +16,15 @@ cascade's ~400 small kernels between threads, which costs more than they compute
 the 2-core dev box, ``scripts/bench_cpu.py``: rHQP controller p50 495 → 347 µs, p99.9
 1300–1500 → 540–570 µs).
 
+Two compiled stages (interior-point levels with the warm active set, the default): the first
+has no ``lax.cond`` — every level returns its warm active-set candidate and the step reports
+whether all of them were certified KKT points; only when one was not does the second, the full
+cascade with its interior-point fallbacks, run on the same input and warm start. The torque is
+the full cascade's either way (the first stage computes exactly the branch the conditionals
+would take); the conditionals alone cost ~60 µs of a ~340 µs step on the dev CPU even when
+their fallback never runs (``RealtimeController(..., two_stage=False)`` compiles the full
+cascade only).
+
 ``params_fn(params, t) -> Params`` (optional) evaluates time-varying references (e.g. the
 tracking splines of :mod:`hqp_jax.scenarios`) *inside* the compiled function, so the per-step
 input stays a single array ``(terms, t)``. New gains / targets / limits are set with
@@ -24,6 +33,8 @@ input stays a single array ``(terms, t)``. New gains / targets / limits are set 
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import os
 import time
 from collections.abc import Callable
@@ -34,7 +45,7 @@ import mujoco
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from hqp_jax import cascade, dynamics
+from hqp_jax import cascade, dynamics, ipm
 from hqp_jax.controller import Controller, Params
 
 ParamsFn = Callable[[Params, jax.Array], Params]
@@ -68,10 +79,12 @@ def pin_to_cpu(cpu: int | None = None) -> int:
 
 class StepInfo:
     """Diagnostics of the last step (numpy, filled in place): status bits, safety clip,
-    per-level slack norms and primal residuals."""
+    per-level slack norms and primal residuals, and whether the full cascade had to run
+    (``full_stage``: some level's warm candidate was not certified)."""
 
     def __init__(self, n_levels: int):
         self.status = 0
+        self.full_stage = False
         self.clip = 0.0
         self.slack_norm = np.zeros(n_levels)
         self.prim_res = np.zeros(n_levels + 1)
@@ -88,6 +101,9 @@ class RealtimeController:
         dtype: float dtype of the compiled cascade (float64 needs ``jax_enable_x64``).
         passive: also compensate the model's passive joint forces (see
             :func:`hqp_jax.dynamics.mujoco_terms`).
+        two_stage: compile the conditional-free first stage too (see the module docstring);
+            ignored (one stage) unless every level uses the interior point with the warm
+            active set.
     """
 
     def __init__(
@@ -97,6 +113,7 @@ class RealtimeController:
         params_fn: ParamsFn | None = None,
         dtype=jnp.float64,
         passive: bool = False,
+        two_stage: bool = True,
     ):
         if dtype == jnp.float64 and not jax.config.jax_enable_x64:
             raise ValueError("float64 needs jax.config.update('jax_enable_x64', True) first")
@@ -124,7 +141,7 @@ class RealtimeController:
 
         offs, shp = self._offsets, shapes
 
-        def flat_step(x, p, s):
+        def flat_step(ctrl, x, p, s):
             parts = [x[offs[i]:offs[i + 1]].reshape(shp[i]) for i in range(len(shp))]
             terms = dynamics.Terms(*parts[:9])
             t = parts[9]
@@ -136,13 +153,23 @@ class RealtimeController:
                 if info.levels else jnp.zeros(self.n_levels, dtype)
             prim = jnp.stack([lv.prim_res for lv in info.levels]) if info.levels else \
                 jnp.zeros(self.n_levels + 1, dtype)
+            certified = jnp.all(jnp.stack([lv.fast for lv in info.levels])) if info.levels \
+                else jnp.asarray(True)
             diag = jnp.concatenate([jnp.stack([info.status.astype(dtype), info.clip]), slack,
-                                    prim.astype(dtype)])
+                                    prim.astype(dtype), certified.astype(dtype)[None]])
             return tau, ravel_pytree(state)[0], diag
 
         x0 = jnp.asarray(self._x, dtype)
         t0 = time.perf_counter()
-        self._compiled = jax.jit(flat_step).lower(x0, p_flat, s_flat).compile()
+        self._compiled = jax.jit(functools.partial(flat_step, ctrl)).lower(
+            x0, p_flat, s_flat).compile()
+        self._first = None
+        cfg = ctrl.config
+        if two_stage and cfg.warm_active_set and cfg.formulation != "osf" and all(
+                isinstance(q, ipm.IPMSettings) for q in (cfg.qp, cfg.reg_qp or cfg.qp)):
+            first = dataclasses.replace(ctrl, config=dataclasses.replace(cfg, fallback=False))
+            self._first = jax.jit(functools.partial(flat_step, first)).lower(
+                x0, p_flat, s_flat).compile()
         self.compile_s = time.perf_counter() - t0
         self._p = p_flat
         self._s0 = s_flat
@@ -170,14 +197,22 @@ class RealtimeController:
 
     def solve(self, x: np.ndarray) -> np.ndarray:
         """Run the compiled cascade on a packed input; returns τ (nv,) as numpy."""
-        tau, self._s, diag = self._compiled(x, self._p, self._s)
+        full = self._first is None
+        if not full:
+            tau, s, diag = self._first(x, self._p, self._s)
+            d = np.asarray(diag)
+            full = d[-1] < 0.5  # a level's warm candidate was not certified
+        if full:
+            tau, s, diag = self._compiled(x, self._p, self._s)
+            d = np.asarray(diag)
+        self._s = s
         tau = np.asarray(tau)
-        d = np.asarray(diag)
         info = self.info
+        info.full_stage = bool(full and self._first is not None)
         info.status, info.clip = int(d[0]), float(d[1])
         k = self.n_levels
         info.slack_norm[:] = d[2:2 + k]
-        info.prim_res[:] = d[2 + k:]
+        info.prim_res[:] = d[2 + k:-1]
         return tau
 
     def step(self, data: mujoco.MjData, t: float | None = None) -> np.ndarray:

@@ -9,8 +9,10 @@ level 2 damps all joints (kvj = 10), then the torque regularization. The AOT-com
 robot.ctrl_from_tau(τ)``, ``mujoco.mj_step``). Per step, with ``time.perf_counter_ns`` and the
 garbage collector off:
 
-* **controller** — ``rt.solve(x)``: host→device copy of the packed state, the compiled cascade,
-  the torque (and diagnostics) back to numpy;
+* **controller** — ``rt.solve(x)``: host→device copy of the packed state, the compiled cascade
+  (its conditional-free first stage, and the full cascade too on the steps where a level's
+  warm candidate was not certified: counted as ``n_full_stage``), the torque (and diagnostics)
+  back to numpy;
 * **full step** — ``rt.pack(data) + rt.solve(x)``: state in → C MuJoCo dynamics terms →
   cascade → torque out.
 
@@ -169,6 +171,7 @@ def run_method(meth: str, steps: int, ref_every: int, duration: float) -> dict:
     ts = np.zeros(steps)
     ee = np.zeros((steps, rb.nf, 3))
     status = np.zeros(steps, np.int64)
+    full_stage = np.zeros(steps, bool)
     refs = []
     ns = time.perf_counter_ns
     gc.collect()
@@ -185,6 +188,7 @@ def run_method(meth: str, steps: int, ref_every: int, duration: float) -> dict:
             ts[k] = data.time % duration
             ee[k] = rt._buf.pos
             status[k] = rt.info.status
+            full_stage[k] = rt.info.full_stage
             if ref_every and k % ref_every == 0:  # a copy of the packed input, nothing else
                 refs.append((x.copy(), tau.copy()))
             data.ctrl[:] = rb.ctrl_from_tau(tau)
@@ -196,7 +200,8 @@ def run_method(meth: str, steps: int, ref_every: int, duration: float) -> dict:
     return dict(ctrl=ctrl, rt=rt, ep=ep, t_ctrl=t_ctrl, t_full=t_full, refs=refs,
                 tracking_max_err_mm=float(1e3 * err.max()),
                 tracking_rms_err_mm=float(1e3 * np.sqrt(np.mean(err ** 2))),
-                n_status_not_ok=int(np.count_nonzero(status)))
+                n_status_not_ok=int(np.count_nonzero(status)),
+                n_full_stage=int(np.count_nonzero(full_stage)))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -400,6 +405,9 @@ def table(report: dict) -> str:
             f"{c['p999_us']:7.1f} {c['max_us']:8.1f} | {f['avg_us']:8.1f} {f['p50_us']:7.1f} "
             f"{f['p999_us']:7.1f} {f['max_us']:8.1f} | {report[meth]['compile_s']:9.1f} | "
             f"{pp['avg']:9.1f} {pp['min']:7.1f} {pp['max']:8.1f}")
+    stages = [f"{m} {report[m]['n_full_stage']}" for m in ("rhqp", "hqp", "osf") if m in report]
+    lines.append("steps that also ran the full cascade (a level's warm candidate not certified): "
+                 + ", ".join(stages))
     ref = report.get("reference", {})
     if ref:
         lines.append("reference cascades from Python (all levels), µs; rel. Δτ vs ours:")
@@ -447,7 +455,8 @@ def main(argv=None) -> int:
                         "compile_s": float(r["rt"].compile_s),
                         "tracking_max_err_mm": r["tracking_max_err_mm"],
                         "tracking_rms_err_mm": r["tracking_rms_err_mm"],
-                        "n_status_not_ok": r["n_status_not_ok"]}
+                        "n_status_not_ok": r["n_status_not_ok"],
+                        "n_full_stage": r["n_full_stage"]}
     if "rhqp" in results and results["rhqp"]["refs"] and a.ref_solvers:
         print(f"[bench_cpu] reference cascades on {len(results['rhqp']['refs'])} states ...",
               flush=True)

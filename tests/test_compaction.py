@@ -14,7 +14,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from hqp_jax import cascade, controller, dynamics, robot, sim
+from hqp_jax import cascade, controller, dynamics, qp, robot, sim
 
 ROBOT = robot.load()
 B = 12
@@ -127,3 +127,9 @@ def test_config_validation():
         cascade.CascadeConfig(fallback_capacity=1.5)
     with pytest.raises(TypeError, match="batch_axis"):
         cascade.CascadeConfig(batch_axis=3)
+    # fallback=False (the real-time path's first stage) needs a fast path to fall back from.
+    with pytest.raises(ValueError, match="fallback=False"):
+        cascade.CascadeConfig(fallback=False, warm_active_set=False)
+    with pytest.raises(ValueError, match="fallback=False"):
+        cascade.CascadeConfig(fallback=False, reg_qp=qp.ADMMSettings())
+    cascade.CascadeConfig(fallback=False)
