@@ -101,9 +101,9 @@ class RealtimeController:
         dtype: float dtype of the compiled cascade (float64 needs ``jax_enable_x64``).
         passive: also compensate the model's passive joint forces (see
             :func:`hqp_jax.dynamics.mujoco_terms`).
-        two_stage: compile the conditional-free first stage too (see the module docstring);
-            ignored (one stage) unless every level uses the interior point with the warm
-            active set.
+        two_stage: compile the conditional-free first stage too (see the module docstring;
+            about 1.6× the compile time); ignored (one stage) unless every level uses the
+            interior point with the warm active set.
     """
 
     def __init__(
@@ -196,7 +196,10 @@ class RealtimeController:
         return x
 
     def solve(self, x: np.ndarray) -> np.ndarray:
-        """Run the compiled cascade on a packed input; returns τ (nv,) as numpy."""
+        """Run the compiled cascade on a packed input; returns τ (nv,) as numpy.
+
+        The first stage runs; when it reports a level whose warm candidate was not certified,
+        the full cascade runs on the same input and warm start (``info.full_stage``)."""
         full = self._first is None
         if not full:
             tau, s, diag = self._first(x, self._p, self._s)
