@@ -22,8 +22,9 @@ whether all of them were certified KKT points; only when one was not does the se
 cascade with its interior-point fallbacks, run on the same input and warm start. The torque is
 the full cascade's either way (the first stage computes exactly the branch the conditionals
 would take); the conditionals alone cost ~60 µs of a ~340 µs step on the dev CPU even when
-their fallback never runs (``RealtimeController(..., two_stage=False)`` compiles the full
-cascade only).
+their fallback never runs. On a step that does need the interior point the first stage is
+wasted (~270 µs): where active bounds change on many steps and the worst case matters more than
+the median, ``RealtimeController(..., two_stage=False)`` compiles the full cascade only.
 
 ``params_fn(params, t) -> Params`` (optional) evaluates time-varying references (e.g. the
 tracking splines of :mod:`hqp_jax.scenarios`) *inside* the compiled function, so the per-step
