@@ -172,6 +172,15 @@ class RealtimeController:
             self._first = jax.jit(functools.partial(flat_step, first)).lower(
                 x0, p_flat, s_flat).compile()
         self.compile_s = time.perf_counter() - t0
+        # The first execution of a compiled XLA:CPU executable costs milliseconds (measured on
+        # the dev box: 6–8 ms, then ~0.3 ms): run each stage once here, on the template input
+        # (its outputs are discarded), so that the loop's first tick — and the first step that
+        # needs the full stage — does not pay it.
+        t0 = time.perf_counter()
+        for exe in (self._compiled, self._first):
+            if exe is not None:
+                jax.block_until_ready(exe(x0, p_flat, s_flat))
+        self.warmup_s = time.perf_counter() - t0
         self._p = p_flat
         self._s0 = s_flat
         self._s = s_flat
