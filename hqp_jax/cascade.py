@@ -155,15 +155,19 @@ class CascadeConfig:
         if not 0.0 < self.fallback_capacity <= 1.0:
             raise ValueError(
                 f"fallback_capacity must lie in (0, 1], got {self.fallback_capacity!r}")
-        if not self.fallback and not (
-                self.warm_active_set and isinstance(self.qp, ipm.IPMSettings)
-                and isinstance(self.reg_qp or self.qp, ipm.IPMSettings)):
+        if not self.fallback and not self.fast_path_everywhere:
             raise ValueError("fallback=False needs warm_active_set=True and interior-point "
                              "settings for every level (it drops the interior point's fallback "
                              "behind the warm active-set candidate)")
         for name in ("rank_tol", "freeze_tol", "active_tol", "clip_tol", "fallback_damping"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+
+    @property
+    def fast_path_everywhere(self) -> bool:
+        """Every QP level (task levels and regularization) tries the warm active set first:
+        ``warm_active_set`` with interior-point settings for both (see :func:`_fast_path`)."""
+        return all(_fast_path(self, s) for s in (self.qp, self.reg_qp or self.qp))
 
     def slack_bounded(self, k: int) -> bool:
         if isinstance(self.slack_bounds, bool):
@@ -421,8 +425,7 @@ def _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y, z_ref):
     zc, yc, ok = qpsolve.active_set_solve(problem, warm_y < -thr, warm_y > thr, x_ref=z_ref)
 
     def fast_sol():
-        zcl = jnp.clip(problem.A @ zc, problem.l, problem.u)
-        prim, dual, _, _ = qpsolve._residuals(problem, zc, zcl, yc)
+        zcl, prim, dual, _, _ = qpsolve._evaluate(problem, zc, yc)
         return qpsolve.QPSolution(zc, zcl, yc, prim, dual,
                                   jnp.asarray(qpsolve.SOLVED, jnp.int32), jnp.asarray(True))
 

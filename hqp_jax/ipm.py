@@ -247,12 +247,11 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
     x, s_u, s_l, z_u, z_l, nu, _ = lax.fori_loop(0, settings.iters, body, st)
     # Back to the caller's scaling: y = ŷ r / c.
     y = (z_u - z_l + fe * (Sel.T @ nu)) * r / c
-    box = (jnp.where(l_fin, l, -jnp.inf), jnp.where(u_fin, u, jnp.inf))
 
     def point(x_, y_):
         """(x, z, y, prim, dual, prim_tol, dual_tol) of a candidate."""
-        z_ = jnp.clip(A @ x_, *box)
-        return (x_, z_, y_, *qpmod._residuals(qp, x_, z_, y_))
+        z_, *res = qpmod._evaluate(qp, x_, y_)
+        return (x_, z_, y_, *res)
 
     cand = point(x, y)
     polished = jnp.zeros((), bool)

@@ -411,6 +411,13 @@ def _residuals(qp: QP, x, z, y):
     return prim, dual, prim_tol, dual_tol
 
 
+def _evaluate(qp: QP, x, y):
+    """``(z, prim, dual, prim_tol, dual_tol)`` of a candidate ``(x, y)``: ``z = clip(A x, l, u)``
+    and OSQP's unscaled residuals at ``(x, z, y)``."""
+    z = jnp.clip(qp.A @ x, qp.l, qp.u)
+    return (z, *_residuals(qp, x, z, y))
+
+
 def _active_set(z, y, l, u, eq):
     """OSQP's polish rule: (lower, upper) masks; equalities count as active (routed by sign y)."""
     lower = (z - l < -y) & ~eq

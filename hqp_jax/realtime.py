@@ -46,7 +46,7 @@ import mujoco
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from hqp_jax import cascade, dynamics, ipm
+from hqp_jax import cascade, dynamics
 from hqp_jax.controller import Controller, Params
 
 ParamsFn = Callable[[Params, jax.Array], Params]
@@ -166,8 +166,7 @@ class RealtimeController:
             x0, p_flat, s_flat).compile()
         self._first = None
         cfg = ctrl.config
-        if two_stage and cfg.warm_active_set and cfg.formulation != "osf" and all(
-                isinstance(q, ipm.IPMSettings) for q in (cfg.qp, cfg.reg_qp or cfg.qp)):
+        if two_stage and cfg.formulation != "osf" and cfg.fast_path_everywhere:
             first = dataclasses.replace(ctrl, config=dataclasses.replace(cfg, fallback=False))
             self._first = jax.jit(functools.partial(flat_step, first)).lower(
                 x0, p_flat, s_flat).compile()
