@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import importlib.metadata
 import json
 import math
@@ -91,8 +92,9 @@ def parse_args(argv=None):
     p.add_argument("--polish-iters", type=int, default=4, help="ADMMSettings.polish_iters")
     p.add_argument("--no-polish", action="store_true", help="ADMMSettings.polish = False")
     p.add_argument("--unroll", type=int, default=1, help="ADMMSettings.unroll")
-    p.add_argument("--solver", default="admm", choices=("admm", "ipm"),
-                   help="hqp_jax.qp (ADMM) or hqp_jax.ipm (interior point)")
+    p.add_argument("--solver", default="admm", choices=("admm", "native", "ipm"),
+                   help="hqp_jax.qp (ADMM), hqp_jax.native (the same ADMM as one C++ kernel, "
+                        "CPU) or hqp_jax.ipm (interior point)")
     p.add_argument("--ipm-iters", type=int, default=50, help="IPMSettings.iters")
     p.add_argument("--ipm-no-polish", action="store_true",
                    help="IPMSettings.polish = False (default: the active-set polish on)")
@@ -342,13 +344,23 @@ def _quiet_stdout():
         os.close(saved)
 
 
+@dataclasses.dataclass(frozen=True)
+class Native:
+    """``ADMMSettings`` solved by :func:`hqp_jax.native.solve` (hashable: a jit static arg)."""
+
+    admm: object
+
+
 def solve_any(qp, settings, warm=None):
-    """``hqp_jax.qp.solve`` or ``hqp_jax.ipm.solve``, by the type of ``settings`` (static)."""
-    from hqp_jax import ipm
+    """``hqp_jax.qp.solve``, ``hqp_jax.native.solve`` or ``hqp_jax.ipm.solve``, by the type of
+    ``settings`` (static)."""
+    from hqp_jax import ipm, native
     from hqp_jax import qp as qpmod
 
     if isinstance(settings, ipm.IPMSettings):
         return ipm.solve(qp, settings, warm)
+    if isinstance(settings, Native):
+        return native.solve(qp, settings.admm, warm)
     return qpmod.solve(qp, settings, warm)
 
 
@@ -418,8 +430,6 @@ def latency(kinds: dict, settings, dtype, dev, n_solves: int, refs, warmup: int 
 
 def sweep(kinds: dict, settings, dtype, dev, budgets: list[int]) -> dict:
     """Smallest ADMM budget reaching each tolerance for 90 % / 99 % of every kind."""
-    import dataclasses
-
     import jax
 
     from hqp_jax import qp as qpmod
@@ -469,6 +479,27 @@ def is_oom(e: BaseException) -> bool:
                                   "OOM", "Failed to allocate", "MemoryError"))
 
 
+def batch_accuracy(probs: list[dict], res, c: int, dtype, n_check: int = 1024) -> dict:
+    """Status and accuracy of the first ``n_check`` solutions of a timed batched chunk.
+
+    The chunk holds ``probs`` cyclically (entry ``i`` is ``probs[i % len(probs)]``, padded);
+    each solution is scored against the problem's exact reference with :func:`rel_error` at
+    1e-6 (float64) or 1e-3 (float32), so a throughput figure says how many of its solutions
+    were right, not only how fast they came.
+    """
+    from hqp_jax import qp as qpmod
+
+    k = min(c, n_check)
+    xs = np.asarray(res.x[:k], np.float64)
+    status = np.asarray(res.status[:k])
+    tol = 1e-6 if dtype == np.float64 else 1e-3
+    errs = [rel_error(probs[i % len(probs)], xs[i], probs[i % len(probs)]["_xref"])
+            for i in range(k)]
+    return dict(checked=k, solved_frac=float(np.mean(status == qpmod.SOLVED)),
+                accuracy_tol=tol, within_tol=share_within(errs, tol),
+                finite=bool(np.all(np.isfinite(xs))))
+
+
 def throughput(kind: str, probs: list[dict], settings, dtype, dev, batches, chunk: int,
                limit_s: float) -> list[dict]:
     import jax
@@ -501,6 +532,7 @@ def throughput(kind: str, probs: list[dict], settings, dtype, dev, batches, chun
                 reps += 1
                 if dt > 1.0:
                     break
+            acc = batch_accuracy(probs, outs[0], c, dtype)
             del outs, chunks
         except Exception as e:  # noqa: BLE001 -- only OOM ends the series, anything else raises
             if not is_oom(e):
@@ -509,7 +541,7 @@ def throughput(kind: str, probs: list[dict], settings, dtype, dev, batches, chun
             break
         rows.append(dict(batch=b, chunk=c, n=shape[0], m=shape[1], compile_s=t_compile,
                          run_s=best, repeats=reps, problems_per_s=n_chunks * c / best,
-                         us_per_problem=1e6 * best / (n_chunks * c)))
+                         us_per_problem=1e6 * best / (n_chunks * c), **acc))
         if best > limit_s:
             break
     return rows
@@ -533,7 +565,9 @@ def print_report(out: dict) -> None:
         print(f"settings: interior point, iters={s['iters']} tol={s['tol']} "
               f"polish={s['polish']}")
     else:
-        print(f"settings: ADMM, iters={s['iters']} rho={s['rho']} ruiz={s['ruiz_iters']} "
+        name = "ADMM (hqp_jax.native C++ kernel)" if out["config"].get("solver") == "native" \
+            else "ADMM"
+        print(f"settings: {name}, iters={s['iters']} rho={s['rho']} ruiz={s['ruiz_iters']} "
               f"polish={s['polish']} rounds={s['polish_rounds']} "
               f"polish_iters={s['polish_iters']}")
     refs = out["config"]["refs"]
@@ -566,14 +600,15 @@ def print_report(out: dict) -> None:
     if out.get("throughput"):
         print("\nbatched throughput (jit(vmap(solve)) over device-resident chunks)")
         print(f"{'kind':28s} {'batch':>6s} {'chunk':>6s} {'run s':>8s} {'problems/s':>11s} "
-              f"{'us/problem':>10s}")
+              f"{'us/problem':>10s} {'solved':>6s} {'in tol':>6s}")
         for kind, rows in out["throughput"].items():
             for r in rows:
                 if r.get("oom"):
                     print(f"{kind:28s} {r['batch']:>6d} {r['chunk']:>6d}  OOM")
                     continue
                 print(f"{kind:28s} {r['batch']:>6d} {r['chunk']:>6d} {r['run_s']:>8.4f} "
-                      f"{r['problems_per_s']:>11.0f} {r['us_per_problem']:>10.2f}")
+                      f"{r['problems_per_s']:>11.0f} {r['us_per_problem']:>10.2f} "
+                      f"{100 * r['solved_frac']:>5.0f}% {100 * r['within_tol']:>5.0f}%")
     print(f"\ntotal wall time {out['wall_s']:.0f} s")
 
 
@@ -602,6 +637,20 @@ def main(argv=None) -> int:
         settings = qpmod.ADMMSettings(iters=a.iters, rho=a.rho, ruiz_iters=a.ruiz,
                                       polish=not a.no_polish, polish_rounds=a.polish_rounds,
                                       polish_iters=a.polish_iters, unroll=a.unroll)
+    admm_settings = settings
+    if a.solver == "native":
+        from hqp_jax import native
+
+        if a.device != "cpu":
+            raise SystemExit("--solver native is a CPU kernel: use --device cpu")
+        t0 = time.perf_counter()
+        native.build()
+        print(f"[bench_qp] native kernel ready in {time.perf_counter() - t0:.1f} s", flush=True)
+        settings = Native(settings)
+        if not a.skip_sweep:
+            print("[bench_qp] the iteration sweep runs hqp_jax.qp's iterate: skipped for "
+                  "--solver native (same iterations)", flush=True)
+            a.skip_sweep = True
     print(f"[bench_qp] device {dev} ({getattr(dev, 'device_kind', '')}), {a.dtype}, "
           f"source {a.source}", flush=True)
 
@@ -626,7 +675,7 @@ def main(argv=None) -> int:
             dtype=a.dtype, device=a.device, solver=a.solver, n_solves=a.n_solves,
             sweep=a.sweep,
             batches=a.batches, chunk=a.chunk, refs=a.refs, quick=a.quick,
-            settings={k: getattr(settings, k) for k in settings.__dataclass_fields__},
+            settings={k: getattr(admm_settings, k) for k in admm_settings.__dataclass_fields__},
         ),
     )
     t0 = time.perf_counter()

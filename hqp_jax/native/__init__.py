@@ -1,0 +1,194 @@
+r"""The ADMM solve of :mod:`hqp_jax.qp` as one native CPU kernel (an XLA FFI custom call).
+
+On XLA:CPU a level-sized QP solved by :func:`hqp_jax.qp.solve` is ~730 small kernels (Ruiz
+passes, 50 iterations, 3 polish rounds, residuals) at 0.25–1 µs each: its latency is kernel
+launches, not arithmetic. :func:`solve` runs the **same algorithm** (the same canonical form,
+settings, iterations, polish, residuals, infeasibility certificates and status codes; see
+:mod:`hqp_jax.qp`'s module docstring for the math) as one C++ kernel, ``admm.cc`` beside this file:
+one launch per call, batches looped inside it.
+
+* Same answers: the arithmetic is the same sequence of operations except that the x-update uses
+  two triangular solves with the Cholesky factor of ``K`` where :func:`hqp_jax.qp.setup` folds
+  ``K⁻¹`` into one iteration matrix; the two agree to round-off amplified by the iteration
+  (``tests/test_native.py`` compares them on the cascade's own level QPs and on the corpus).
+* ``jit``, ``vmap`` (``vmap_method="broadcast_all"``: a batch is one call that loops over its
+  problems) and ``grad``. Gradients are always the implicit mode of :mod:`hqp_jax.qp` (the
+  ``custom_vjp`` through the KKT system of the identified active set), whatever
+  ``ADMMSettings.grad`` says: there is no unrolled graph to differentiate through.
+* float32 and float64; CPU only (on another backend lowering fails with XLA's "no registered
+  implementation" error — use :func:`hqp_jax.qp.solve` there).
+* Non-finite input: status ``NON_FINITE``, the sanitized warm start as output, zero gradients.
+
+Building: the kernel is compiled on first use with the system C++ compiler (``$CXX``, else
+``c++``/``g++``) with ``-O3 -march=native -fopenmp-simd -fno-math-errno`` (IEEE arithmetic, no
+fast-math), C++17, against the XLA FFI headers that ship with jaxlib (~8 s), into
+``$HQP_JAX_NATIVE_CACHE`` (default ``~/.cache/hqp_jax/native``), keyed by a hash of the source,
+the flags, jaxlib's version and the CPU model; later processes load it. :func:`available` says
+whether that worked; :func:`build` raises with the compiler's message.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hqp_jax import qp as qpmod
+
+__all__ = ["NativeBuildError", "available", "build", "solve"]
+
+_SRC = Path(__file__).with_name("admm.cc")
+# -mprefer-vector-width=256: on AVX-512 CPUs the 512-bit loops were slower on these short
+# (15–45 element) vectors (dev box: 57 -> 45 µs per 15 x 30 solve); x86 only.
+_FLAGS = ("-O3", "-march=native", "-fopenmp-simd", "-fno-math-errno", "-std=c++17", "-shared",
+          "-fPIC") + (("-mprefer-vector-width=256",) if platform.machine() in ("x86_64", "AMD64")
+                      else ())
+_TARGETS = {np.dtype(np.float64): "hqp_admm_f64", np.dtype(np.float32): "hqp_admm_f32"}
+
+
+class NativeBuildError(RuntimeError):
+    """The native kernel could not be compiled or loaded (no compiler, a compile error)."""
+
+
+def _compiler() -> str:
+    for c in (os.environ.get("CXX"), "c++", "g++", "clang++"):
+        if c and shutil.which(c):
+            return c
+    raise NativeBuildError("no C++ compiler found (set $CXX, or install g++)")
+
+
+def _library_path(cxx: str) -> Path:
+    import jaxlib
+
+    from hqp_jax import machine
+
+    key = hashlib.sha256()
+    for part in (_SRC.read_bytes(), " ".join(_FLAGS).encode(), cxx.encode(),
+                 jaxlib.__version__.encode(), machine.cpu_model().encode()):
+        key.update(part)
+        key.update(b"\0")
+    root = Path(os.environ.get("HQP_JAX_NATIVE_CACHE",
+                               Path.home() / ".cache" / "hqp_jax" / "native"))
+    return root / key.hexdigest()[:16] / "libhqp_admm.so"
+
+
+@functools.cache
+def build() -> Path:
+    """Compile (once per source/flags/jaxlib/CPU, cached on disk), load and register the kernel.
+
+    Returns:
+        The shared library's path.
+
+    Raises:
+        NativeBuildError: no compiler, or the compiler failed (its output is in the message).
+    """
+    cxx = _compiler()
+    lib = _library_path(cxx)
+    if not lib.exists():
+        lib.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
+            out = Path(tmp) / lib.name
+            cmd = [cxx, *_FLAGS, "-isystem", jax.ffi.include_dir(), str(_SRC), "-o", str(out)]
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+            if proc.returncode != 0:
+                raise NativeBuildError(f"{' '.join(cmd)} failed:\n{proc.stderr[-4000:]}")
+            os.replace(out, lib)  # atomic: a concurrent process sees all of it or nothing
+    so = ctypes.cdll.LoadLibrary(str(lib))
+    for name, sym in (("hqp_admm_f64", so.HqpAdmmF64), ("hqp_admm_f32", so.HqpAdmmF32)):
+        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(sym), platform="cpu")
+    return lib
+
+
+def available() -> bool:
+    """True when the kernel is built (or could be built now) and registered."""
+    try:
+        build()
+    except NativeBuildError:
+        return False
+    return True
+
+
+def _attrs(settings: qpmod.ADMMSettings) -> dict:
+    i, f = np.int64, np.float64
+    return dict(
+        iters=i(settings.iters), ruiz_iters=i(settings.ruiz_iters), polish=i(settings.polish),
+        polish_iters=i(settings.polish_iters), polish_rounds=i(settings.polish_rounds),
+        rho=f(settings.rho), rho_eq_scale=f(settings.rho_eq_scale), rho_min=f(settings.rho_min),
+        sigma=f(settings.sigma), alpha=f(settings.alpha),
+        polish_rho=f(-1.0 if settings.polish_rho is None else settings.polish_rho),
+        polish_delta=f(-1.0 if settings.polish_delta is None else settings.polish_delta),
+        eps_abs=f(settings.eps_abs), eps_rel=f(settings.eps_rel),
+        eps_prim_inf=f(settings.eps_prim_inf), eps_dual_inf=f(settings.eps_dual_inf),
+    )
+
+
+def _solve_fwd_only(settings: qpmod.ADMMSettings, qp: qpmod.QP,
+                    warm: qpmod.QPState | None) -> qpmod.QPSolution:
+    build()
+    dtype = jnp.result_type(*qp)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.result_type(float)
+    P, q, A, l, u = (jnp.asarray(v, dtype) for v in qp)
+    n, m = q.shape[0], l.shape[0]
+    if (q.ndim != 1 or l.shape != (m,) or u.shape != (m,) or P.shape != (n, n)
+            or A.shape != (m, n)):
+        raise ValueError(f"one QP per call (vmap for batches): P (n, n), q (n,), A (m, n), "
+                         f"l, u (m,); got P {P.shape}, q {q.shape}, A {A.shape}, l {l.shape}, "
+                         f"u {u.shape}")
+    if warm is None:
+        warm = qpmod.QPState(jnp.zeros(n, dtype), jnp.zeros(m, dtype), jnp.zeros(m, dtype))
+    x0, z0, y0 = (jnp.asarray(v, dtype) for v in warm)
+    if x0.shape != (n,) or z0.shape != (m,) or y0.shape != (m,):
+        raise ValueError(f"warm start shapes {x0.shape}, {z0.shape}, {y0.shape} do not match "
+                         f"n = {n}, m = {m}")
+    vec = lambda k: jax.ShapeDtypeStruct((k,), dtype)
+    scal = jax.ShapeDtypeStruct((), dtype)
+    i32 = jax.ShapeDtypeStruct((), jnp.int32)
+    # vmap_method "broadcast_all": under vmap every operand gets the batch dims in front and the
+    # kernel loops over them (one launch per batch).
+    call = jax.ffi.ffi_call(_TARGETS[np.dtype(dtype)],
+                            (vec(n), vec(m), vec(m), scal, scal, i32, i32),
+                            vmap_method="broadcast_all")
+    x, z, y, prim, dual, status, polished = call(P, q, A, l, u, x0, z0, y0, **_attrs(settings))
+    return qpmod.QPSolution(x, z, y, prim, dual, status, polished != 0)
+
+
+def _fwd(settings, qp, warm):
+    sol = _solve_fwd_only(settings, qp, warm)
+    return sol, (qp, sol, warm)
+
+
+_solve = jax.custom_vjp(_solve_fwd_only, nondiff_argnums=(0,))
+_solve.defvjp(_fwd, qpmod._solve_implicit_bwd)
+
+
+_DEFAULT = qpmod.ADMMSettings()
+
+
+def solve(qp: qpmod.QP, settings: qpmod.ADMMSettings = _DEFAULT,
+          warm: qpmod.QPState | None = None) -> qpmod.QPSolution:
+    """:func:`hqp_jax.qp.solve` as one native CPU kernel (same arguments, same result record).
+
+    Args:
+        qp: :class:`~hqp_jax.qp.QP`, ``P`` (n, n), ``q`` (n,), ``A`` (m, n), ``l``, ``u`` (m,):
+            one problem (``vmap`` for batches, as with :func:`hqp_jax.qp.solve`).
+        settings: static :class:`~hqp_jax.qp.ADMMSettings` (``grad`` is ignored: implicit).
+        warm: optional :class:`~hqp_jax.qp.QPState` warm start.
+
+    Returns:
+        :class:`~hqp_jax.qp.QPSolution`, unscaled, OSQP's infinity-norm residuals.
+
+    Raises:
+        NativeBuildError: the kernel could not be built on this machine.
+    """
+    return _solve(settings, qp, warm)

@@ -1,0 +1,569 @@
+// hqp_jax native CPU kernel: the fixed-iteration ADMM (OSQP) solve of hqp_jax/qp.py as ONE
+// XLA FFI custom call, so that a level QP costs one kernel launch instead of ~730 small XLA:CPU
+// kernels. The arithmetic is the same algorithm, step for step (see hqp_jax/qp.py's module
+// docstring for the math): Ruiz equilibration, per-row rho, one Cholesky of
+// K = P~ + sigma I + A~' R A~, `iters` over-relaxed ADMM iterations, `polish_rounds` active-set
+// polish rounds (proximal method of multipliers), OSQP's unscaled residuals, infeasibility
+// certificates and the status code. Non-finite input gives status NON_FINITE and the sanitized
+// warm start as output (never NaN).
+//
+// Buffers (row-major, any leading batch dims, identical on every input: vmap_method
+// "broadcast_all"): P (..., n, n), q (..., n), A (..., m, n), l, u (..., m), x0 (..., n),
+// z0, y0 (..., m); results x (..., n), z, y (..., m), prim, dual (...), status (...) int32,
+// polished (...) int32.
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <limits>
+#include <memory>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+constexpr int kSolved = 0, kMaxIter = 1, kPrimalInf = 2, kDualInf = 3, kNonFinite = 4;
+constexpr double kInfBound = 1e20;
+
+struct Settings {
+  int64_t iters, ruiz_iters, polish, polish_iters, polish_rounds;
+  double rho, rho_eq_scale, rho_min, sigma, alpha, polish_rho, polish_delta;
+  double eps_abs, eps_rel, eps_prim_inf, eps_dual_inf;
+};
+
+template <typename T>
+T inf_norm(const T* v, int k) {
+  T r = 0;
+#pragma omp simd reduction(max : r)
+  for (int i = 0; i < k; ++i) r = std::max(r, std::abs(v[i]));
+  return r;
+}
+
+template <typename T>
+T dot(const T* a, const T* b, int k) {
+  T s = 0;
+#pragma omp simd reduction(+ : s)
+  for (int i = 0; i < k; ++i) s += a[i] * b[i];
+  return s;
+}
+
+template <typename T>
+T clip_scale(T s) {  // OSQP: norms below 1e-4 mean an empty row / column
+  return s < T(1e-4) ? T(1) : std::min(s, T(1e4));
+}
+
+// In-place lower Cholesky of the (k, k) row-major matrix K; a non-positive pivot poisons the
+// factor with NaN (as LAPACK's potrf does in jax.scipy), which the callers' finiteness tests see.
+template <typename T>
+void cholesky(T* K, int k) {
+  for (int j = 0; j < k; ++j) {
+    T d = K[j * k + j] - dot(&K[j * k], &K[j * k], j);
+    if (!(d > 0)) {
+      std::fill(K, K + k * k, std::numeric_limits<T>::quiet_NaN());
+      return;
+    }
+    d = std::sqrt(d);
+    K[j * k + j] = d;
+    const T inv = T(1) / d;
+    for (int i = j + 1; i < k; ++i) {
+      K[i * k + j] = (K[i * k + j] - dot(&K[i * k], &K[j * k], j)) * inv;
+    }
+  }
+}
+
+// Solve (L L') v = b in place (L from cholesky()): forward substitution by rows of L (dot
+// products), back substitution with L' by rows of L too (axpy updates), both contiguous.
+template <typename T>
+void cho_solve(const T* L, T* v, int k) {
+  for (int i = 0; i < k; ++i) v[i] = (v[i] - dot(L + i * k, v, i)) / L[i * k + i];
+  for (int i = k - 1; i >= 0; --i) {
+    const T xi = v[i] / L[i * k + i];
+    v[i] = xi;
+    const T* r = L + i * k;
+#pragma omp simd
+    for (int p = 0; p < i; ++p) v[p] -= r[p] * xi;
+  }
+}
+
+// X = (L L')^-1 for the factor L of cholesky(): L Y = I, then L' X = Y, both by whole-row
+// updates of length k (vectorized) rather than k column solves.
+template <typename T>
+void cho_inverse(const T* L, T* X, int k) {
+  std::fill(X, X + k * k, T(0));
+  for (int i = 0; i < k; ++i) {
+    T* xi = X + i * k;
+    xi[i] = 1;
+    for (int p = 0; p < i; ++p) {
+      const T lp = L[i * k + p];
+      const T* xp = X + p * k;
+#pragma omp simd
+      for (int j = 0; j < k; ++j) xi[j] -= lp * xp[j];
+    }
+    const T inv = T(1) / L[i * k + i];
+#pragma omp simd
+    for (int j = 0; j < k; ++j) xi[j] *= inv;
+  }
+  for (int i = k - 1; i >= 0; --i) {
+    T* xi = X + i * k;
+    for (int p = i + 1; p < k; ++p) {
+      const T lp = L[p * k + i];
+      const T* xp = X + p * k;
+#pragma omp simd
+      for (int j = 0; j < k; ++j) xi[j] -= lp * xp[j];
+    }
+    const T inv = T(1) / L[i * k + i];
+#pragma omp simd
+    for (int j = 0; j < k; ++j) xi[j] *= inv;
+  }
+}
+
+template <typename T>
+void matvec(const T* M, const T* v, T* out, int rows, int cols) {  // out = M v
+  for (int i = 0; i < rows; ++i) out[i] = dot(M + i * cols, v, cols);
+}
+
+// out (cols, rows) = M' for the (rows, cols) row-major M: products with M' become dot
+// products over contiguous rows (an axpy form re-reads and re-writes its output per row).
+template <typename T>
+void transpose(const T* M, int rows, int cols, T* out) {
+  for (int i = 0; i < rows; ++i)
+    for (int j = 0; j < cols; ++j) out[j * rows + i] = M[i * cols + j];
+}
+
+// out[j] = max_i |M[i, j]| of the (rows, cols) row-major M (0 when rows = 0).
+template <typename T>
+void colmax(const T* __restrict M, int rows, int cols, T* __restrict out) {
+  std::fill(out, out + cols, T(0));
+  for (int i = 0; i < rows; ++i) {
+    const T* r = M + i * cols;
+#pragma omp simd
+    for (int j = 0; j < cols; ++j) out[j] = std::max(out[j], std::abs(r[j]));
+  }
+}
+
+// K += A' diag(w) A for the (m, n) row-major A (rank-one updates over contiguous rows); rows
+// with w = 0 are skipped.
+template <typename T>
+void add_gram(const T* A, const T* w, T* K, int m, int n) {
+  for (int r = 0; r < m; ++r) {
+    if (w[r] == T(0)) continue;
+    const T* a = A + r * n;
+    for (int i = 0; i < n; ++i) {
+      const T wi = w[r] * a[i];
+      T* k = K + i * n;
+#pragma omp simd
+      for (int j = 0; j < n; ++j) k[j] += wi * a[j];
+    }
+  }
+}
+
+template <typename T>
+T clip(T v, T lo, T hi) {
+  return std::min(std::max(v, lo), hi);
+}
+
+template <typename T>
+struct Residuals {
+  T prim, dual, ptol, dtol;
+};
+
+// OSQP's unscaled residuals at (x, z, y) of the problem (P, q, A), At = A'; scratch Ax (m),
+// Px, Aty (n).
+template <typename T>
+Residuals<T> residuals(const T* P, const T* q, const T* A, const T* At, const T* x, const T* z,
+                       const T* y, int n, int m, T* Ax, T* Px, T* Aty) {
+  matvec(A, x, Ax, m, n);
+  matvec(P, x, Px, n, n);
+  matvec(At, y, Aty, n, m);
+  Residuals<T> r{0, 0, 0, 0};
+  for (int i = 0; i < m; ++i) {
+    r.prim = std::max(r.prim, std::abs(Ax[i] - z[i]));
+    r.ptol = std::max(r.ptol, std::max(std::abs(Ax[i]), std::abs(z[i])));
+  }
+  for (int j = 0; j < n; ++j) {
+    r.dual = std::max(r.dual, std::abs(Px[j] + q[j] + Aty[j]));
+    r.dtol = std::max(r.dtol, std::max(std::abs(Px[j]), std::max(std::abs(Aty[j]),
+                                                                  std::abs(q[j]))));
+  }
+  return r;
+}
+
+template <typename T>
+class Solver {
+ public:
+  Solver(int n, int m, const Settings& s) : n_(n), m_(m), s_(s) {
+    const size_t nn = size_t(n) * n, mn = size_t(m) * n;
+    P_.resize(nn), q_.resize(n), A_.resize(mn), l_.resize(m), u_.resize(m);
+    Ps_.resize(nn), qs_.resize(n), As_.resize(mn), ls_.resize(m), us_.resize(m);
+    D_.resize(n), E_.resize(m), rho_.resize(m), eq_.resize(m), K_.resize(nn);
+    x_.resize(n), z_.resize(m), y_.resize(m), xp_.resize(n), yp_.resize(m);
+    v_.resize(std::max(n, m)), w_.resize(std::max(n, m));
+    ax_.resize(m), px_.resize(n), aty_.resize(n);
+    bx_.resize(n), bz_.resize(m), by_.resize(m);
+    lower_.resize(m), upper_.resize(m), act_.resize(m), b_.resize(m), rhs0_.resize(n);
+    sx_.resize(n), sy_.resize(m), sz_.resize(m), ox_.resize(n), oz_.resize(m),
+        oy_.resize(m);
+  }
+
+  bool matches(int n, int m, const Settings& s) const {
+    return n == n_ && m == m_ && std::memcmp(&s, &s_, sizeof(Settings)) == 0;
+  }
+
+  void solve(const T* P, const T* q, const T* A, const T* l, const T* u, const T* x0,
+             const T* z0, const T* y0, T* x, T* z, T* y, T* prim, T* dual, int32_t* status,
+             int32_t* polished) {
+    const int n = n_, m = m_;
+    const T inf = std::numeric_limits<T>::infinity();
+    // _cast + _sanitize
+    bool ok = true;
+    for (int i = 0; i < n * n; ++i) ok &= std::isfinite(P[i]);
+    for (int i = 0; i < n; ++i) ok &= std::isfinite(q[i]);
+    for (int i = 0; i < m * n; ++i) ok &= std::isfinite(A[i]);
+    for (int i = 0; i < m; ++i) ok &= !std::isnan(l[i]) && !std::isnan(u[i]);
+    for (int i = 0; i < n; ++i)
+      for (int j = 0; j < n; ++j)
+        P_[i * n + j] = ok ? T(0.5) * (P[i * n + j] + P[j * n + i]) : T(i == j);
+    for (int i = 0; i < n; ++i) q_[i] = ok ? q[i] : T(0);
+    for (int i = 0; i < m * n; ++i) A_[i] = ok ? A[i] : T(0);
+    transpose(A_.data(), m, n, At_.data());
+    for (int i = 0; i < m; ++i) {
+      l_[i] = ok ? l[i] : -inf;
+      u_[i] = ok ? u[i] : inf;
+    }
+    auto fin = [](T v) { return std::isfinite(v) ? v : T(0); };
+    for (int i = 0; i < n; ++i) x_[i] = fin(x0[i]);
+    for (int i = 0; i < m; ++i) z_[i] = fin(z0[i]), y_[i] = fin(y0[i]);
+    if (!ok) {
+      std::copy(x_.begin(), x_.end(), x);
+      std::copy(z_.begin(), z_.end(), z);
+      std::copy(y_.begin(), y_.end(), y);
+      *prim = 0, *dual = 0, *status = kNonFinite, *polished = 0;
+      return;
+    }
+    setup();
+    // to scaled: x / D, E z, c y / E
+    for (int j = 0; j < n; ++j) x_[j] /= D_[j];
+    for (int i = 0; i < m; ++i) z_[i] *= E_[i], y_[i] = c_ * y_[i] / E_[i];
+    for (int64_t k = 0; k + 1 < s_.iters; ++k) step();
+    std::copy(x_.begin(), x_.end(), xp_.begin());
+    std::copy(y_.begin(), y_.end(), yp_.begin());
+    step();
+    // from scaled
+    for (int j = 0; j < n; ++j) bx_[j] = D_[j] * x_[j];
+    for (int i = 0; i < m; ++i) bz_[i] = z_[i] / E_[i], by_[i] = E_[i] * y_[i] / c_;
+    Residuals<T> r = res(bx_.data(), bz_.data(), by_.data());
+    bool pol = false;
+    if (s_.polish) {
+      std::copy(x_.begin(), x_.end(), sx_.begin());
+      std::copy(z_.begin(), z_.end(), sz_.begin());
+      std::copy(y_.begin(), y_.end(), sy_.begin());
+      for (int64_t round = 0; round < s_.polish_rounds; ++round) {
+        polish_round();  // sx_, sz_, sy_ (scaled candidate) -> ox_, oz_, oy_ (scaled), masks
+        // the polished point, unscaled
+        for (int j = 0; j < n; ++j) cx_[j] = D_[j] * ox_[j];
+        for (int i = 0; i < m; ++i) cz_[i] = oz_[i] / E_[i], cy_[i] = E_[i] * oy_[i] / c_;
+        Residuals<T> rp = res(cx_.data(), cz_.data(), cy_.data());
+        const T tol_p = T(s_.eps_abs) + T(s_.eps_rel) * rp.ptol;
+        const T tol_d = T(s_.eps_abs) + T(s_.eps_rel) * rp.dtol;
+        bool sign_ok = true, finite = true;
+        for (int i = 0; i < m; ++i) {
+          if (lower_[i] && !eq_[i]) sign_ok &= cy_[i] <= tol_d;
+          if (upper_[i] && !eq_[i]) sign_ok &= cy_[i] >= -tol_d;
+          finite &= std::isfinite(cy_[i]);
+        }
+        for (int j = 0; j < n; ++j) finite &= std::isfinite(cx_[j]);
+        const bool acc = finite && sign_ok && rp.prim <= std::max(r.prim, tol_p) &&
+                         rp.dual <= std::max(r.dual, tol_d);
+        if (acc) {
+          std::copy(cx_.begin(), cx_.end(), bx_.begin());
+          std::copy(cz_.begin(), cz_.end(), bz_.begin());
+          std::copy(cy_.begin(), cy_.end(), by_.begin());
+          r = rp;
+        }
+        pol |= acc;
+        for (int j = 0; j < n; ++j) sx_[j] = fin(ox_[j]);
+        matvec(As_.data(), sx_.data(), sz_.data(), m, n);
+        for (int i = 0; i < m; ++i) sy_[i] = fin(oy_[i]);
+      }
+    }
+    const bool solved = r.prim <= T(s_.eps_abs) + T(s_.eps_rel) * r.ptol &&
+                        r.dual <= T(s_.eps_abs) + T(s_.eps_rel) * r.dtol;
+    int st = kMaxIter;
+    if (solved) {
+      st = kSolved;
+    } else {
+      bool pinf, dinf;
+      certificates(&pinf, &dinf);
+      st = pinf ? kPrimalInf : (dinf ? kDualInf : kMaxIter);
+    }
+    std::copy(bx_.begin(), bx_.end(), x);
+    std::copy(bz_.begin(), bz_.end(), z);
+    std::copy(by_.begin(), by_.end(), y);
+    *prim = r.prim, *dual = r.dual, *status = st, *polished = pol;
+  }
+
+ private:
+  Residuals<T> res(const T* x, const T* z, const T* y) {
+    return residuals(P_.data(), q_.data(), A_.data(), At_.data(), x, z, y, n_, m_, ax_.data(),
+                     px_.data(), aty_.data());
+  }
+
+  void ruiz() {  // D_, E_, c_ (qp._ruiz)
+    const int n = n_, m = m_;
+    std::fill(D_.begin(), D_.end(), T(1));
+    std::fill(E_.begin(), E_.end(), T(1));
+    c_ = 1;
+    if (s_.ruiz_iters <= 0) return;
+    std::copy(P_.begin(), P_.end(), Ps_.begin());
+    std::copy(q_.begin(), q_.end(), qs_.begin());
+    std::copy(A_.begin(), A_.end(), As_.begin());
+    T* dD = v_.data();
+    T* dE = w_.data();
+    for (int64_t it = 0; it < s_.ruiz_iters; ++it) {
+      // P~ stays exactly symmetric (dD_i dD_j == dD_j dD_i), so its column maxima are row maxima.
+      for (int j = 0; j < n; ++j) dD[j] = inf_norm(&Ps_[j * n], n);
+      colmax(As_.data(), m, n, cx_.data());
+      for (int i = 0; i < m; ++i) dE[i] = inf_norm(&As_[i * n], n);
+      // the square roots and divisions in separate loops, so that they vectorize
+#pragma omp simd
+      for (int j = 0; j < n; ++j) dD[j] = T(1) / std::sqrt(clip_scale(std::max(dD[j], cx_[j])));
+#pragma omp simd
+      for (int i = 0; i < m; ++i) dE[i] = T(1) / std::sqrt(clip_scale(dE[i]));
+      for (int i = 0; i < n; ++i)
+        for (int j = 0; j < n; ++j) Ps_[i * n + j] *= dD[i] * dD[j];
+      for (int i = 0; i < m; ++i)
+        for (int j = 0; j < n; ++j) As_[i * n + j] *= dE[i] * dD[j];
+      for (int j = 0; j < n; ++j) qs_[j] *= dD[j], D_[j] *= dD[j];
+      for (int i = 0; i < m; ++i) E_[i] *= dE[i];
+      T mean = 0;
+      for (int j = 0; j < n; ++j) mean += inf_norm(&Ps_[j * n], n);
+      mean /= T(n);
+      const T gamma = T(1) / clip_scale(std::max(mean, inf_norm(qs_.data(), n)));
+      for (auto& v : Ps_) v *= gamma;
+      for (auto& v : qs_) v *= gamma;
+      c_ *= gamma;
+    }
+  }
+
+  void setup() {  // qp.setup (without the folded iteration matrix: Cholesky solves instead)
+    const int n = n_, m = m_;
+    ruiz();
+    for (int i = 0; i < n; ++i)
+      for (int j = 0; j < n; ++j) Ps_[i * n + j] = c_ * (D_[i] * P_[i * n + j] * D_[j]);
+    for (int j = 0; j < n; ++j) qs_[j] = c_ * D_[j] * q_[j];
+    for (int i = 0; i < m; ++i)
+      for (int j = 0; j < n; ++j) As_[i * n + j] = E_[i] * A_[i * n + j] * D_[j];
+    transpose(As_.data(), m, n, Ast_.data());
+    const T inf = std::numeric_limits<T>::infinity();
+    for (int i = 0; i < m; ++i) {
+      const bool li = l_[i] <= T(-kInfBound), ui = u_[i] >= T(kInfBound);
+      ls_[i] = li ? -inf : E_[i] * l_[i];
+      us_[i] = ui ? inf : E_[i] * u_[i];
+      eq_[i] = (l_[i] == u_[i]) && !li && !ui;
+      rho_[i] = (li && ui) ? T(s_.rho_min) : (eq_[i] ? T(s_.rho * s_.rho_eq_scale) : T(s_.rho));
+      rinv_[i] = T(1) / rho_[i];
+    }
+    std::copy(Ps_.begin(), Ps_.end(), K_.begin());
+    for (int i = 0; i < n; ++i) K_[i * n + i] += T(s_.sigma);
+    add_gram(As_.data(), rho_.data(), K_.data(), m, n);
+    cholesky(K_.data(), n);
+    // Explicit K^-1, as qp.setup: one mat-vec per iteration instead of two triangular solves.
+    cho_inverse(K_.data(), Kinv_.data(), n);
+  }
+
+  void step() {  // one over-relaxed ADMM iteration on the scaled state (qp._step)
+    const int n = n_, m = m_;
+    const T a = T(s_.alpha), b = T(1) - a, sigma = T(s_.sigma);
+    T* v = w_.data();    // (m) rho z - y
+    T* t = v_.data();    // (n) A~' v, then x^
+    T* rhs = cx_.data();  // (n)
+    T* zt = cz_.data();   // (m) z^ = A~ x^
+#pragma omp simd
+    for (int i = 0; i < m; ++i) v[i] = rho_[i] * z_[i] - y_[i];
+    matvec(Ast_.data(), v, t, n, m);
+#pragma omp simd
+    for (int j = 0; j < n; ++j) rhs[j] = t[j] + sigma * x_[j] - qs_[j];
+    matvec(Kinv_.data(), rhs, t, n, n);
+    matvec(As_.data(), t, zt, m, n);
+#pragma omp simd
+    for (int i = 0; i < m; ++i) {
+      const T zr = a * zt[i] + b * z_[i];
+      const T zn = clip(zr + y_[i] * rinv_[i], ls_[i], us_[i]);
+      y_[i] += rho_[i] * (zr - zn);
+      z_[i] = zn;
+    }
+#pragma omp simd
+    for (int j = 0; j < n; ++j) x_[j] = a * t[j] + b * x_[j];
+  }
+
+  void polish_round() {  // qp._polish on the scaled candidate (sx_, sz_, sy_)
+    const int n = n_, m = m_;
+    const bool f64 = sizeof(T) >= 8;
+    const T prho = T(s_.polish_rho > 0 ? s_.polish_rho : (f64 ? 1e6 : 1e3));
+    const T delta = T(s_.polish_delta > 0 ? s_.polish_delta : (f64 ? 1e-9 : 1e-5));
+    for (int i = 0; i < m; ++i) {
+      bool lo = (sz_[i] - ls_[i] < -sy_[i]) && !eq_[i];
+      bool up = (us_[i] - sz_[i] < sy_[i]) && !eq_[i] && !lo;
+      lo = lo || (eq_[i] && sy_[i] < 0);
+      up = up || (eq_[i] && sy_[i] >= 0);
+      lower_[i] = lo, upper_[i] = up;
+      act_[i] = (lo || up) ? T(1) : T(0);
+      b_[i] = (lo && std::isfinite(ls_[i]) ? ls_[i] : T(0)) +
+              (up && std::isfinite(us_[i]) ? us_[i] : T(0));
+      wt_[i] = prho * act_[i];
+    }
+    std::copy(Ps_.begin(), Ps_.end(), Kp_.begin());
+    for (int i = 0; i < n; ++i) Kp_[i * n + i] += delta;
+    add_gram(As_.data(), wt_.data(), Kp_.data(), m, n);  // P~ + delta I + prho Aw' Aw
+    cholesky(Kp_.data(), n);
+    matvec(Ast_.data(), b_.data(), rhs0_.data(), n, m);  // Aw' b (b = 0 off the active set)
+    for (int j = 0; j < n; ++j) rhs0_[j] = prho * rhs0_[j] - qs_[j];
+    for (int j = 0; j < n; ++j) ox_[j] = sx_[j];
+    for (int i = 0; i < m; ++i) oy_[i] = act_[i] * sy_[i];
+    T* t = v_.data();
+    for (int64_t k = 0; k < s_.polish_iters; ++k) {
+      matvec(Ast_.data(), oy_.data(), t, n, m);  // Aw' y (y = 0 off the active set)
+      for (int j = 0; j < n; ++j) t[j] = delta * ox_[j] + rhs0_[j] - t[j];
+      cho_solve(Kp_.data(), t, n);
+      std::copy(t, t + n, ox_.begin());
+      matvec(As_.data(), ox_.data(), oz_.data(), m, n);
+      for (int i = 0; i < m; ++i) oy_[i] = act_[i] * (oy_[i] + prho * (oz_[i] - b_[i]));
+    }
+    matvec(As_.data(), ox_.data(), oz_.data(), m, n);
+    for (int i = 0; i < m; ++i) oz_[i] = clip(oz_[i], ls_[i], us_[i]);
+  }
+
+  void certificates(bool* pinf, bool* dinf) {  // qp._certificates on the last ADMM difference
+    const int n = n_, m = m_;
+    const T tiny = std::sqrt(std::numeric_limits<T>::min());
+    T* dx = cx_.data();
+    T* dy = cy_.data();
+    for (int j = 0; j < n; ++j) dx[j] = D_[j] * (x_[j] - xp_[j]);
+    T ny = 0, support = 0;
+    for (int i = 0; i < m; ++i) {
+      const bool li = l_[i] <= T(-kInfBound), ui = u_[i] >= T(kInfBound);
+      T d = E_[i] * (y_[i] - yp_[i]) / c_;
+      if (ui) d = li ? T(0) : std::min(d, T(0));
+      if (li && !ui) d = std::max(d, T(0));
+      dy[i] = d;
+      ny = std::max(ny, std::abs(d));
+      support += (ui ? T(0) : u_[i]) * std::max(d, T(0)) + (li ? T(0) : l_[i]) * std::min(d, T(0));
+    }
+    matvec(At_.data(), dy, aty_.data(), n, m);
+    const T eps_p = T(s_.eps_prim_inf) * ny;
+    *pinf = ny > tiny && inf_norm(aty_.data(), n) <= eps_p && support <= -eps_p;
+    const T nx = inf_norm(dx, n);
+    const T eps_d = T(s_.eps_dual_inf) * nx;
+    matvec(A_.data(), dx, ax_.data(), m, n);
+    bool rows_ok = true;
+    for (int i = 0; i < m; ++i) {
+      const bool li = l_[i] <= T(-kInfBound), ui = u_[i] >= T(kInfBound);
+      const T a = ax_[i];
+      if (li && ui) continue;
+      rows_ok &= ui ? a >= -eps_d : (li ? a <= eps_d : std::abs(a) <= eps_d);
+    }
+    matvec(P_.data(), dx, px_.data(), n, n);
+    T qdx = 0;
+    for (int j = 0; j < n; ++j) qdx += q_[j] * dx[j];
+    *dinf = nx > tiny && inf_norm(px_.data(), n) <= eps_d && qdx <= -eps_d && rows_ok;
+  }
+
+  int n_, m_;
+  Settings s_;
+  T c_ = 1;
+  std::vector<T> P_, q_, A_, l_, u_, Ps_, qs_, As_, ls_, us_, D_, E_, rho_, K_;
+  std::vector<char> eq_, lower_, upper_;  // not vector<bool>: bit access is slow
+  std::vector<T> x_, z_, y_, xp_, yp_, v_, w_, ax_, px_, aty_, bx_, bz_, by_;
+  std::vector<T> act_, b_, rhs0_, sx_, sy_, sz_, ox_, oz_, oy_;
+  std::vector<T> Kp_ = std::vector<T>(size_t(n_) * n_), Kinv_ = std::vector<T>(size_t(n_) * n_);
+  std::vector<T> wt_ = std::vector<T>(m_), rinv_ = std::vector<T>(m_);
+  std::vector<T> At_ = std::vector<T>(size_t(m_) * n_), Ast_ = std::vector<T>(size_t(m_) * n_);
+  std::vector<T> cx_ = std::vector<T>(n_), cz_ = std::vector<T>(m_), cy_ = std::vector<T>(m_);
+};
+
+template <ffi::DataType DT>
+ffi::Error AdmmImpl(ffi::Buffer<DT> P, ffi::Buffer<DT> q, ffi::Buffer<DT> A, ffi::Buffer<DT> l,
+                    ffi::Buffer<DT> u, ffi::Buffer<DT> x0, ffi::Buffer<DT> z0,
+                    ffi::Buffer<DT> y0, ffi::ResultBuffer<DT> x, ffi::ResultBuffer<DT> z,
+                    ffi::ResultBuffer<DT> y, ffi::ResultBuffer<DT> prim,
+                    ffi::ResultBuffer<DT> dual, ffi::ResultBuffer<ffi::S32> status,
+                    ffi::ResultBuffer<ffi::S32> polished, int64_t iters, int64_t ruiz_iters,
+                    int64_t polish, int64_t polish_iters, int64_t polish_rounds, double rho,
+                    double rho_eq_scale, double rho_min, double sigma, double alpha,
+                    double polish_rho, double polish_delta, double eps_abs, double eps_rel,
+                    double eps_prim_inf, double eps_dual_inf) {
+  using T = ffi::NativeType<DT>;
+  auto qd = q.dimensions();
+  auto ld = l.dimensions();
+  if (qd.size() < 1 || ld.size() < 1) return ffi::Error::InvalidArgument("q, l need >= 1 dim");
+  const int n = static_cast<int>(qd.back());
+  const int m = static_cast<int>(ld.back());
+  if (n <= 0) return ffi::Error::InvalidArgument("n must be >= 1");
+  const int64_t batch = static_cast<int64_t>(q.element_count()) / n;
+  if (static_cast<int64_t>(P.element_count()) != batch * n * n ||
+      static_cast<int64_t>(A.element_count()) != batch * m * n ||
+      static_cast<int64_t>(l.element_count()) != batch * m ||
+      static_cast<int64_t>(u.element_count()) != batch * m ||
+      static_cast<int64_t>(x0.element_count()) != batch * n ||
+      static_cast<int64_t>(z0.element_count()) != batch * m ||
+      static_cast<int64_t>(y0.element_count()) != batch * m)
+    return ffi::Error::InvalidArgument("hqp_admm: inconsistent buffer sizes");
+  const Settings s{iters,  ruiz_iters,   polish,  polish_iters, polish_rounds, rho,
+                   rho_eq_scale, rho_min, sigma, alpha,        polish_rho,    polish_delta,
+                   eps_abs, eps_rel, eps_prim_inf, eps_dual_inf};
+  // One workspace per thread, reused while (n, m, settings) stay the same (no allocation on
+  // the real-time path's steady state).
+  thread_local std::unique_ptr<Solver<T>> cache;
+  if (!cache || !cache->matches(n, m, s)) cache = std::make_unique<Solver<T>>(n, m, s);
+  Solver<T>& solver = *cache;
+  for (int64_t b = 0; b < batch; ++b) {
+    solver.solve(P.typed_data() + b * n * n, q.typed_data() + b * n, A.typed_data() + b * m * n,
+                 l.typed_data() + b * m, u.typed_data() + b * m, x0.typed_data() + b * n,
+                 z0.typed_data() + b * m, y0.typed_data() + b * m, x->typed_data() + b * n,
+                 z->typed_data() + b * m, y->typed_data() + b * m, prim->typed_data() + b,
+                 dual->typed_data() + b, status->typed_data() + b, polished->typed_data() + b);
+  }
+  return ffi::Error::Success();
+}
+
+#define HQP_BIND(DT)                                                                          \
+  ffi::Ffi::Bind()                                                                            \
+      .Arg<ffi::Buffer<DT>>()                                                                 \
+      .Arg<ffi::Buffer<DT>>()                                                                 \
+      .Arg<ffi::Buffer<DT>>()                                                                 \
+      .Arg<ffi::Buffer<DT>>()                                                                 \
+      .Arg<ffi::Buffer<DT>>()                                                                 \
+      .Arg<ffi::Buffer<DT>>()                                                                 \
+      .Arg<ffi::Buffer<DT>>()                                                                 \
+      .Arg<ffi::Buffer<DT>>()                                                                 \
+      .Ret<ffi::Buffer<DT>>()                                                                 \
+      .Ret<ffi::Buffer<DT>>()                                                                 \
+      .Ret<ffi::Buffer<DT>>()                                                                 \
+      .Ret<ffi::Buffer<DT>>()                                                                 \
+      .Ret<ffi::Buffer<DT>>()                                                                 \
+      .Ret<ffi::Buffer<ffi::S32>>()                                                           \
+      .Ret<ffi::Buffer<ffi::S32>>()                                                           \
+      .Attr<int64_t>("iters")                                                                 \
+      .Attr<int64_t>("ruiz_iters")                                                            \
+      .Attr<int64_t>("polish")                                                                \
+      .Attr<int64_t>("polish_iters")                                                          \
+      .Attr<int64_t>("polish_rounds")                                                         \
+      .Attr<double>("rho")                                                                    \
+      .Attr<double>("rho_eq_scale")                                                           \
+      .Attr<double>("rho_min")                                                                \
+      .Attr<double>("sigma")                                                                  \
+      .Attr<double>("alpha")                                                                  \
+      .Attr<double>("polish_rho")                                                             \
+      .Attr<double>("polish_delta")                                                           \
+      .Attr<double>("eps_abs")                                                                \
+      .Attr<double>("eps_rel")                                                                \
+      .Attr<double>("eps_prim_inf")                                                           \
+      .Attr<double>("eps_dual_inf")
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(HqpAdmmF64, AdmmImpl<ffi::F64>, HQP_BIND(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(HqpAdmmF32, AdmmImpl<ffi::F32>, HQP_BIND(ffi::F32));

@@ -1,0 +1,168 @@
+"""Tests of hqp_jax.native (the ADMM of hqp_jax.qp as one C++ XLA FFI kernel).
+
+Oracles: hqp_jax.qp.solve (the same algorithm in XLA), DAQP (exact), central finite differences
+of the exact solution. Tolerances are stated at each assertion. The kernel is compiled on first
+use (~8 s); without a C++ compiler the module skips, a compile error fails.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hqp_jax import native, qp, qp_corpus, reference
+
+FIELDS = ("P", "q", "A", "l", "u")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def kernel():
+    try:
+        native._compiler()
+    except native.NativeBuildError as e:
+        pytest.skip(f"no C++ compiler: {e}")
+    return native.build()  # a compile error fails the tests here
+
+
+def _qp(p, dtype=jnp.float64):
+    return qp.QP(*(jnp.asarray(p[k], dtype) for k in FIELDS))
+
+
+def _small_problem(seed=0):
+    """Strictly convex, unique and strictly complementary solution (checked against DAQP)."""
+    rng = np.random.default_rng(seed)
+    n, m = 8, 12
+    B = rng.normal(size=(n, n))
+    P = B @ B.T / n + 0.5 * np.eye(n)
+    A = rng.normal(size=(m, n))
+    x0 = rng.normal(size=n) * 0.1
+    l = A @ x0 - rng.uniform(0.1, 1.0, m)
+    u = A @ x0 + rng.uniform(0.1, 1.0, m)
+    l[0] = u[0] = A[0] @ x0  # one equality
+    u[3] = np.inf
+    l[4] = -np.inf
+    return dict(P=P, q=rng.normal(size=n), A=A, l=l, u=u)
+
+
+@pytest.mark.timeout(300)
+def test_matches_xla_admm_on_corpus():
+    """Same statuses as hqp_jax.qp.solve on 80 corpus QPs (feasible, infeasible, unbounded);
+    on the solved ones x within 1e-6 relative of it, and as close to DAQP's exact solution."""
+    C = qp_corpus.make_corpus(80, seed=1, kinds=qp_corpus.FEASIBLE_KINDS
+                              + qp_corpus.INFEASIBLE_KINDS)
+    s = qp.ADMMSettings()
+    ours = jax.jit(lambda Q: native.solve(Q, s))
+    xla = jax.jit(lambda Q: qp.solve(Q, s))
+    n_solved = 0
+    for p in C:
+        a, b = xla(_qp(p)), ours(_qp(p))
+        assert int(a.status) == int(b.status), p["kind"]
+        assert np.all(np.isfinite(np.asarray(b.x)))
+        if int(b.status) == qp.SOLVED:
+            n_solved += 1
+            scale = max(1.0, float(jnp.max(jnp.abs(a.x))))
+            assert float(jnp.max(jnp.abs(a.x - b.x))) <= 1e-6 * scale, p["kind"]
+            if np.linalg.eigvalsh(p["P"])[0] > 1e-8:  # unique solution: compare x itself
+                xr = reference.solve_reference(*(p[k] for k in FIELDS), solver="daqp")[0]
+                rel = lambda x, xr=xr: np.max(np.abs(np.asarray(x) - xr)) / max(1.0, np.max(
+                    np.abs(xr)))
+                # SOLVED bounds the residuals, not |x - x*| (ill-conditioned levels): as close
+                # to the exact solution as the XLA solver, or within 1e-6
+                assert rel(b.x) <= max(1e-6, rel(a.x) + 1e-6), (p["kind"], rel(b.x), rel(a.x))
+        assert abs(float(a.prim_res) - float(b.prim_res)) <= 1e-6 * max(1.0, float(a.prim_res))
+    assert n_solved >= 20  # the comparison above is not vacuous
+
+
+@pytest.mark.timeout(120)
+def test_vmap_equals_single_and_warm_start():
+    """A vmapped batch is one kernel call looping over the problems: bitwise equal to the
+    single solves. A warm start from the solution stays there (1e-9)."""
+    C = qp_corpus.make_corpus(6, seed=2, kinds=("rhqp_level1",))
+    Q = qp.QP(*(jnp.asarray(np.stack([p[k] for p in C])) for k in FIELDS))
+    s = qp.ADMMSettings()
+    batched = jax.jit(jax.vmap(lambda Q: native.solve(Q, s)))(Q)
+    single = jax.jit(lambda Q: native.solve(Q, s))
+    for i, p in enumerate(C):
+        one = single(_qp(p))
+        np.testing.assert_array_equal(np.asarray(batched.x[i]), np.asarray(one.x))
+        np.testing.assert_array_equal(np.asarray(batched.status[i]), np.asarray(one.status))
+    p = _small_problem()
+    sol = single(_qp(p))
+    assert int(sol.status) == qp.SOLVED
+    again = jax.jit(lambda Q, w: native.solve(Q, s, w))(_qp(p), qp.warm_state(sol))
+    assert float(jnp.max(jnp.abs(again.x - sol.x))) <= 1e-9
+
+
+@pytest.mark.timeout(120)
+def test_non_finite_input_and_shapes():
+    """NaN / inf input: status NON_FINITE, the warm start as output, zero (finite) gradients;
+    shapes that are not one QP raise at trace time."""
+    p = _small_problem()
+    Q = _qp(p)
+    solve = jax.jit(native.solve)
+    grad = jax.jit(jax.grad(lambda Q: jnp.sum(native.solve(Q).x)))
+    for field, val in (("q", np.nan), ("P", np.inf), ("A", np.nan), ("l", np.nan)):
+        bad = Q._replace(**{field: getattr(Q, field).at[0].set(val)})
+        sol = solve(bad)
+        assert int(sol.status) == qp.NON_FINITE
+        assert np.all(np.asarray(sol.x) == 0.0) and float(sol.prim_res) == 0.0
+        g = grad(bad)
+        assert all(np.all(np.isfinite(np.asarray(v))) for v in g)
+    with pytest.raises(ValueError, match="one QP per call"):
+        native.solve(qp.QP(*(jnp.stack([v, v]) for v in Q)))
+
+
+@pytest.mark.timeout(300)
+def test_gradients_vs_finite_differences_and_xla():
+    """d(c'x*)/d(q, l, u, P) through the native solve (implicit KKT adjoint) vs central
+    differences of DAQP's exact solution, 1e-4 relative, and vs hqp_jax.qp's implicit mode
+    (1e-7 relative)."""
+    p = _small_problem()
+    c = jnp.asarray(np.random.default_rng(3).normal(size=8))
+    xr, yr, _ = reference.solve_reference(*(p[k] for k in FIELDS), solver="daqp")
+    act = np.abs(yr) > 1e-6
+    g = jax.jit(jax.grad(lambda Q: jnp.dot(native.solve(Q).x, c)))(_qp(p))
+    gx = jax.jit(jax.grad(lambda Q: jnp.dot(
+        qp.solve(Q, qp.ADMMSettings(grad="implicit")).x, c)))(_qp(p))
+    for a, b in zip(g, gx, strict=True):
+        assert np.allclose(np.asarray(a), np.asarray(b), rtol=1e-7, atol=1e-7)
+    h = 1e-6
+
+    def fd(field, idx, sym=False):
+        pp = {k: v.copy() for k, v in p.items()}
+        pm = {k: v.copy() for k, v in p.items()}
+        for d, sgn in ((pp, 1), (pm, -1)):
+            d[field][idx] += sgn * h
+            if sym:
+                d[field][idx[::-1]] += sgn * h
+        xp = reference.solve_reference(*(pp[k] for k in FIELDS), solver="daqp", eps=1e-12)[0]
+        xm = reference.solve_reference(*(pm[k] for k in FIELDS), solver="daqp", eps=1e-12)[0]
+        return float(np.asarray(c) @ (xp - xm) / (2 * h))
+
+    ineq = p["l"] < p["u"]
+    checks = [("q", (i,)) for i in range(8)]
+    checks += [("l", (i,)) for i in np.flatnonzero(act & ineq & (yr < 0))[:3]]
+    checks += [("u", (i,)) for i in np.flatnonzero(act & ineq & (yr > 0))[:3]]
+    assert len(checks) >= 10
+    for field, idx in checks:
+        want = fd(field, idx)
+        got = float(getattr(g, field)[idx])
+        assert abs(got - want) <= 1e-4 * max(1.0, abs(want)), (field, idx, got, want)
+    want = fd("P", (1, 2), sym=True)
+    assert abs(float(g.P[1, 2] + g.P[2, 1]) - want) <= 1e-4 * max(1.0, abs(want))
+
+
+@pytest.mark.timeout(120)
+def test_float32():
+    """float32 kernel: the XLA solver's float32 status, x within 1e-3 of the float64 solution
+    (the default eps 1e-6 is below float32's resolution of these residuals, so neither reports
+    SOLVED)."""
+    p = _small_problem()
+    s32 = jax.jit(native.solve)(_qp(p, jnp.float32))
+    s64 = jax.jit(native.solve)(_qp(p))
+    assert s32.x.dtype == jnp.float32
+    assert int(s32.status) == int(jax.jit(qp.solve)(_qp(p, jnp.float32)).status)
+    assert int(s64.status) == qp.SOLVED
+    assert float(jnp.max(jnp.abs(s32.x - s64.x.astype(jnp.float32)))) <= 1e-3
