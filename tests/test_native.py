@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from qp_problems import small_problem as _small_problem
 
 from hqp_jax import native, qp, qp_corpus, reference
 
@@ -28,22 +29,6 @@ def kernel():
 
 def _qp(p, dtype=jnp.float64):
     return qp.QP(*(jnp.asarray(p[k], dtype) for k in FIELDS))
-
-
-def _small_problem(seed=0):
-    """Strictly convex, unique and strictly complementary solution (checked against DAQP)."""
-    rng = np.random.default_rng(seed)
-    n, m = 8, 12
-    B = rng.normal(size=(n, n))
-    P = B @ B.T / n + 0.5 * np.eye(n)
-    A = rng.normal(size=(m, n))
-    x0 = rng.normal(size=n) * 0.1
-    l = A @ x0 - rng.uniform(0.1, 1.0, m)
-    u = A @ x0 + rng.uniform(0.1, 1.0, m)
-    l[0] = u[0] = A[0] @ x0  # one equality
-    u[3] = np.inf
-    l[4] = -np.inf
-    return dict(P=P, q=rng.normal(size=n), A=A, l=l, u=u)
 
 
 @pytest.mark.timeout(300)
