@@ -151,3 +151,26 @@ def test_float32():
     assert int(s32.status) == int(jax.jit(qp.solve)(_qp(p, jnp.float32)).status)
     assert int(s64.status) == qp.SOLVED
     assert float(jnp.max(jnp.abs(s32.x - s64.x.astype(jnp.float32)))) <= 1e-3
+
+
+@pytest.mark.timeout(300)
+def test_bench_qp_native_smoke(tmp_path):
+    """``scripts/bench_qp.py --solver native`` runs end to end and reports every batched
+    solution as checked against the exact reference (figures are not asserted: timings)."""
+    import json
+    import pathlib
+    import subprocess
+    import sys
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    out = tmp_path / "bench.json"
+    subprocess.run([sys.executable, str(root / "scripts" / "bench_qp.py"), "--quick",
+                    "--solver", "native", "--refs", "daqp", "--n-solves", "40",
+                    "--batches", "1,16", "--json", str(out)], check=True, cwd=root, timeout=280)
+    rep = json.loads(out.read_text())
+    assert rep["config"]["solver"] == "native"
+    lat = rep["latency"]["rhqp_level1"]
+    assert lat["ours"]["n"] > 0 and "daqp" in lat["refs"]
+    for rows in rep["throughput"].values():
+        assert [r["batch"] for r in rows] == [1, 16]
+        assert all(r["checked"] >= 1 and r["finite"] for r in rows)
