@@ -322,28 +322,53 @@ class Solver {
     std::copy(A_.begin(), A_.end(), As_.begin());
     T* dD = v_.data();
     T* dE = w_.data();
+    T* pmax = cx_.data();  // (n) row (= column: P~ stays exactly symmetric) maxima of |P~|
+    T* acol = aty_.data();  // (n) column maxima of |A~|
+    T* arow = cz_.data();  // (m) row maxima of |A~|
+    for (int j = 0; j < n; ++j) pmax[j] = inf_norm(&Ps_[j * n], n);
+    colmax(As_.data(), m, n, acol);
+    for (int i = 0; i < m; ++i) arow[i] = inf_norm(&As_[i * n], n);
+    // Each pass sweeps P~ and A~ once: scaling them and taking the maxima the next pass needs
+    // in the same loop (max |fl(g a)| = fl(g max |a|) for g > 0: the cost scaling carries over
+    // to the maxima exactly).
     for (int64_t it = 0; it < s_.ruiz_iters; ++it) {
-      // P~ stays exactly symmetric (dD_i dD_j == dD_j dD_i), so its column maxima are row maxima.
-      for (int j = 0; j < n; ++j) dD[j] = inf_norm(&Ps_[j * n], n);
-      colmax(As_.data(), m, n, cx_.data());
-      for (int i = 0; i < m; ++i) dE[i] = inf_norm(&As_[i * n], n);
-      // the square roots and divisions in separate loops, so that they vectorize
 #pragma omp simd
-      for (int j = 0; j < n; ++j) dD[j] = T(1) / std::sqrt(clip_scale(std::max(dD[j], cx_[j])));
+      for (int j = 0; j < n; ++j) dD[j] = T(1) / std::sqrt(clip_scale(std::max(pmax[j], acol[j])));
 #pragma omp simd
-      for (int i = 0; i < m; ++i) dE[i] = T(1) / std::sqrt(clip_scale(dE[i]));
-      for (int i = 0; i < n; ++i)
-        for (int j = 0; j < n; ++j) Ps_[i * n + j] *= dD[i] * dD[j];
-      for (int i = 0; i < m; ++i)
-        for (int j = 0; j < n; ++j) As_[i * n + j] *= dE[i] * dD[j];
+      for (int i = 0; i < m; ++i) dE[i] = T(1) / std::sqrt(clip_scale(arow[i]));
+      T mean = 0;
+      for (int i = 0; i < n; ++i) {
+        T* r = &Ps_[i * n];
+        const T di = dD[i];
+        T mx = 0;
+#pragma omp simd reduction(max : mx)
+        for (int j = 0; j < n; ++j) {
+          r[j] *= di * dD[j];
+          mx = std::max(mx, std::abs(r[j]));
+        }
+        pmax[i] = mx;
+        mean += mx;
+      }
+      std::fill(acol, acol + n, T(0));
+      for (int i = 0; i < m; ++i) {
+        T* r = &As_[i * n];
+        const T ei = dE[i];
+        T mx = 0;
+#pragma omp simd reduction(max : mx)
+        for (int j = 0; j < n; ++j) {
+          r[j] *= ei * dD[j];
+          const T a = std::abs(r[j]);
+          mx = std::max(mx, a);
+          acol[j] = std::max(acol[j], a);
+        }
+        arow[i] = mx;
+      }
       for (int j = 0; j < n; ++j) qs_[j] *= dD[j], D_[j] *= dD[j];
       for (int i = 0; i < m; ++i) E_[i] *= dE[i];
-      T mean = 0;
-      for (int j = 0; j < n; ++j) mean += inf_norm(&Ps_[j * n], n);
       mean /= T(n);
       const T gamma = T(1) / clip_scale(std::max(mean, inf_norm(qs_.data(), n)));
       for (auto& v : Ps_) v *= gamma;
-      for (auto& v : qs_) v *= gamma;
+      for (int j = 0; j < n; ++j) qs_[j] *= gamma, pmax[j] *= gamma;
       c_ *= gamma;
     }
   }
