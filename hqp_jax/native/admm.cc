@@ -260,6 +260,7 @@ class Solver {
       std::copy(x_.begin(), x_.end(), sx_.begin());
       std::copy(z_.begin(), z_.end(), sz_.begin());
       std::copy(y_.begin(), y_.end(), sy_.begin());
+      kp_valid_ = false;
       for (int64_t round = 0; round < s_.polish_rounds; ++round) {
         polish_round();  // sx_, sz_, sy_ (scaled candidate) -> ox_, oz_, oy_ (scaled), masks
         // the polished point, unscaled
@@ -429,23 +430,33 @@ class Solver {
     const bool f64 = sizeof(T) >= 8;
     const T prho = T(s_.polish_rho > 0 ? s_.polish_rho : (f64 ? 1e6 : 1e3));
     const T delta = T(s_.polish_delta > 0 ? s_.polish_delta : (f64 ? 1e-9 : 1e-5));
+    bool same = kp_valid_;
     for (int i = 0; i < m; ++i) {
       bool lo = (sz_[i] - ls_[i] < -sy_[i]) && !eq_[i];
       bool up = (us_[i] - sz_[i] < sy_[i]) && !eq_[i] && !lo;
       lo = lo || (eq_[i] && sy_[i] < 0);
       up = up || (eq_[i] && sy_[i] >= 0);
+      same &= (lower_[i] != 0) == lo && (upper_[i] != 0) == up;
       lower_[i] = lo, upper_[i] = up;
-      act_[i] = (lo || up) ? T(1) : T(0);
-      b_[i] = (lo && std::isfinite(ls_[i]) ? ls_[i] : T(0)) +
-              (up && std::isfinite(us_[i]) ? us_[i] : T(0));
-      wt_[i] = prho * act_[i];
     }
-    std::copy(Ps_.begin(), Ps_.end(), Kp_.begin());
-    for (int i = 0; i < n; ++i) Kp_[i * n + i] += delta;
-    add_gram(As_.data(), wt_.data(), Kp_.data(), m, n);  // P~ + delta I + prho Aw' Aw
-    cholesky(Kp_.data(), n);
-    matvec(Ast_.data(), b_.data(), rhs0_.data(), n, m);  // Aw' b (b = 0 off the active set)
-    for (int j = 0; j < n; ++j) rhs0_[j] = prho * rhs0_[j] - qs_[j];
+    // The same active set as the previous round: the same matrix, factor and right-hand side
+    // (bit for bit), so they are reused and only the refinement below runs again.
+    if (!same) {
+      for (int i = 0; i < m; ++i) {
+        const bool lo = lower_[i], up = upper_[i];
+        act_[i] = (lo || up) ? T(1) : T(0);
+        b_[i] = (lo && std::isfinite(ls_[i]) ? ls_[i] : T(0)) +
+                (up && std::isfinite(us_[i]) ? us_[i] : T(0));
+        wt_[i] = prho * act_[i];
+      }
+      std::copy(Ps_.begin(), Ps_.end(), Kp_.begin());
+      for (int i = 0; i < n; ++i) Kp_[i * n + i] += delta;
+      add_gram(As_.data(), wt_.data(), Kp_.data(), m, n);  // P~ + delta I + prho Aw' Aw
+      cholesky(Kp_.data(), n);
+      matvec(Ast_.data(), b_.data(), rhs0_.data(), n, m);  // Aw' b (b = 0 off the active set)
+      for (int j = 0; j < n; ++j) rhs0_[j] = prho * rhs0_[j] - qs_[j];
+      kp_valid_ = true;
+    }
     for (int j = 0; j < n; ++j) ox_[j] = sx_[j];
     for (int i = 0; i < m; ++i) oy_[i] = act_[i] * sy_[i];
     T* t = v_.data();
@@ -499,6 +510,7 @@ class Solver {
   int n_, m_;
   Settings s_;
   T c_ = 1;
+  bool kp_valid_ = false;  // Kp_ / rhs0_ hold the factor of the last polish round's active set
   std::vector<T> P_, q_, A_, l_, u_, Ps_, qs_, As_, ls_, us_, D_, E_, rho_, K_;
   std::vector<char> eq_, lower_, upper_;  // not vector<bool>: bit access is slow
   std::vector<T> x_, z_, y_, xp_, yp_, v_, w_, ax_, px_, aty_, bx_, bz_, by_;
