@@ -108,6 +108,12 @@ class CascadeConfig:
             cascade on the rare steps where a level was not certified (the conditionals cost
             ~60 µs of a ~340 µs CPU step even when their fallback never runs). Use it only
             where the caller checks ``LevelInfo.fast`` the same way.
+        native: solve the warm active-set candidate with :func:`hqp_jax.native.active_set_solve`
+            (one C++ kernel per level, CPU only; the same certificate, x to round-off — along a
+            level's non-unique directions the regularization's 1e-10 pull amplifies round-off
+            to ~1e-7 relative, an equally optimal point) instead of the ~70 XLA:CPU kernels of
+            :func:`hqp_jax.qp.active_set_solve`. The real-time controller's default where the
+            kernel builds. Not for GPUs (no kernel there).
         rank_tol: eigenvalue threshold (relative to the largest) of the row-normalized Gram
             matrix below which a direction counts as free (null space).
         freeze_tol: a bound row is frozen for lower levels when its multiplier exceeds
@@ -128,6 +134,7 @@ class CascadeConfig:
     batch_axis: str | None = None
     fallback_capacity: float = 1 / 16
     fallback: bool = True
+    native: bool = False
     rank_tol: float = 1e-11
     freeze_tol: float = 1e-7
     active_tol: float = 1e-6
@@ -155,6 +162,8 @@ class CascadeConfig:
         if not 0.0 < self.fallback_capacity <= 1.0:
             raise ValueError(
                 f"fallback_capacity must lie in (0, 1], got {self.fallback_capacity!r}")
+        if not isinstance(self.native, bool):
+            raise TypeError(f"native must be a bool, got {self.native!r}")
         if not self.fallback and not self.fast_path_everywhere:
             raise ValueError("fallback=False needs warm_active_set=True and interior-point "
                              "settings for every level (it drops the interior point's fallback "
@@ -369,11 +378,11 @@ def _null_basis_normalized_jvp(rank_tol, primals, tangents):
 
 
 def _reduced_solve(P, q, C, lo, hi, x0, Z, warm_x, warm_y, settings, eq_rows=(), fast=False,
-                   batch=(None, 1.0, True)):
+                   batch=(None, 1.0, True, False)):
     """Solve min ½xᵀPx + qᵀx s.t. lo ≤ C x ≤ hi over x = x0 + Z z; returns (x, sol).
 
     ``eq_rows`` (static) are the equality rows (the dynamics rows of hqp); ``batch`` (static)
-    is ``(batch_axis, fallback_capacity, fallback)`` of the fast path."""
+    is ``(batch_axis, fallback_capacity, fallback, native)`` of the fast path."""
     Pz = Z.T @ P @ Z
     Pz = 0.5 * (Pz + Pz.T)
     qz = Z.T @ (P @ x0 + q)
@@ -422,7 +431,13 @@ def _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y, z_ref):
     (``polished`` = certified, status ``MAX_ITER`` when not)."""
     f64 = jnp.finfo(problem.q.dtype).bits >= 64
     thr = (1e-9 if f64 else 1e-4) * (1.0 + jnp.max(jnp.abs(warm_y)))
-    zc, yc, ok = qpsolve.active_set_solve(problem, warm_y < -thr, warm_y > thr, x_ref=z_ref)
+    axis, capacity, fallback, use_native = batch
+    if use_native:
+        from hqp_jax import native  # the C++ kernel is built on first use
+
+        zc, yc, ok = native.active_set_solve(problem, warm_y < -thr, warm_y > thr, x_ref=z_ref)
+    else:
+        zc, yc, ok = qpsolve.active_set_solve(problem, warm_y < -thr, warm_y > thr, x_ref=z_ref)
 
     def fast_sol():
         zcl, prim, dual, _, _ = qpsolve._evaluate(problem, zc, yc)
@@ -434,7 +449,6 @@ def _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y, z_ref):
         # interior point's own polish.
         return ipm.solve(pr, settings, w, eq_rows=eq_rows)._replace(polished=jnp.asarray(False))
 
-    axis, capacity, fallback = batch
     if not fallback:
         status = jnp.where(ok, qpsolve.SOLVED, qpsolve.MAX_ITER).astype(jnp.int32)
         return fast_sol()._replace(status=status, polished=ok)
@@ -630,7 +644,7 @@ def _hierarchy(config, terms, levels, bounds, state, L, Minv):
     infos, xs, ys = [], [], []
     eq_mask = jnp.asarray(lay.rows_eq)
     eq_rows = tuple(i for i, e in enumerate(lay.rows_eq) if e)
-    batch = (config.batch_axis, config.fallback_capacity, config.fallback)
+    batch = (config.batch_axis, config.fallback_capacity, config.fallback, config.native)
     # hqp's dynamics rows are equality rows of level 1 only; below, they join the pins like
     # every achieved task value, so their rank in the reduced space is decided by the same
     # null-space threshold as in rhqp. Kept as equality rows there, they became numerically

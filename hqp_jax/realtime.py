@@ -105,6 +105,10 @@ class RealtimeController:
         two_stage: compile the conditional-free first stage too (see the module docstring;
             about 1.6× the compile time); ignored (one stage) unless every level uses the
             interior point with the warm active set.
+        native: solve the levels' warm active-set candidates with the C++ kernel of
+            :func:`hqp_jax.native.active_set_solve` (``CascadeConfig(native=True)`` for both
+            stages). ``None`` (default): where the kernel builds on this machine and the config
+            uses the warm active set; ``rt.native`` says which was chosen.
     """
 
     def __init__(
@@ -115,9 +119,19 @@ class RealtimeController:
         dtype=jnp.float64,
         passive: bool = False,
         two_stage: bool = True,
+        native: bool | None = None,
     ):
         if dtype == jnp.float64 and not jax.config.jax_enable_x64:
             raise ValueError("float64 needs jax.config.update('jax_enable_x64', True) first")
+        if native is None:
+            from hqp_jax import native as native_mod
+
+            native = (ctrl.config.warm_active_set and ctrl.config.formulation != "osf"
+                      and native_mod.available())
+        if native != ctrl.config.native:
+            ctrl = dataclasses.replace(ctrl, config=dataclasses.replace(ctrl.config,
+                                                                        native=bool(native)))
+        self.native = bool(native)
         self.ctrl = ctrl
         self.robot = ctrl.robot
         self.dtype = dtype

@@ -174,3 +174,40 @@ def test_bench_qp_native_smoke(tmp_path):
     for rows in rep["throughput"].values():
         assert [r["batch"] for r in rows] == [1, 16]
         assert all(r["checked"] >= 1 and r["finite"] for r in rows)
+
+
+@pytest.mark.timeout(300)
+def test_active_set_solve_matches_xla():
+    """native.active_set_solve vs hqp_jax.qp.active_set_solve on corpus QPs, with the active
+    set read off an ADMM solution (mostly right) and an empty guess (mostly wrong): the same
+    certificate on every problem; where certified, the same objective (1e-9 relative), the same
+    P x (1e-7: x itself may move along P's null space, where only the 1e-10 regularization
+    pins it) and feasible."""
+    C = qp_corpus.make_corpus(60, seed=4)
+    s = qp.ADMMSettings(iters=200)
+    admm = jax.jit(lambda Q: qp.solve(Q, s))
+    xla = jax.jit(lambda Q, lo, up, xr: qp.active_set_solve(Q, lo, up, x_ref=xr))
+    ours = jax.jit(lambda Q, lo, up, xr: native.active_set_solve(Q, lo, up, x_ref=xr))
+    n_cert = n_fail = 0
+    for p in C:
+        Q = _qp(p)
+        sol = admm(Q)
+        thr = 1e-9 * (1.0 + float(jnp.max(jnp.abs(sol.y))))
+        none = jnp.zeros_like(sol.y, bool)
+        for lo, up in ((sol.y < -thr, sol.y > thr), (none, none)):
+            xr = sol.x + 0.01
+            xa, ya, oka = xla(Q, lo, up, xr)
+            xb, yb, okb = ours(Q, lo, up, xr)
+            assert bool(oka) == bool(okb), p["kind"]
+            if not bool(okb):
+                n_fail += 1
+                continue
+            n_cert += 1
+            f = lambda x: float(0.5 * x @ Q.P @ x + Q.q @ x)
+            assert abs(f(xa) - f(xb)) <= 1e-9 * (1.0 + abs(f(xa))), p["kind"]
+            px = float(jnp.max(jnp.abs(Q.P @ (xa - xb))))
+            assert px <= 1e-7 * (1.0 + float(jnp.max(jnp.abs(Q.P @ xa)))), (p["kind"], px)
+            Ax = np.asarray(Q.A @ xb)
+            assert np.all(Ax >= p["l"] - 1e-7 * (1 + np.abs(p["l"])))
+            assert np.all(Ax <= p["u"] + 1e-7 * (1 + np.abs(p["u"])))
+    assert n_cert >= 20 and n_fail >= 5, (n_cert, n_fail)

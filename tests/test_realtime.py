@@ -4,7 +4,8 @@ Oracle: the jitted controller (``jax.jit(ctrl.control)``) on the same C MuJoCo t
 warm start. The loop is the paper's tracking task at a quick 0.6 s loop with the wrist-pitch
 torques limited to ±1 N m, so that torque bounds enter and leave the active set and some
 steps' warm active-set candidates fail their certificate: both of the real-time controller's
-compiled stages run.
+compiled stages run. It runs with the native active-set kernel (``hqp_jax.native``) and with
+the XLA one, whichever is the default here, and compares them too.
 """
 
 import jax
@@ -13,7 +14,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from hqp_jax import controller, dynamics, experiments, realtime
+from hqp_jax import controller, dynamics, experiments, native, realtime
 
 STEPS = 300
 pytestmark = pytest.mark.timeout(600)
@@ -31,6 +32,9 @@ def test_realtime_two_stages_match_the_jitted_controller():
     rt = realtime.RealtimeController(ctrl, ep, params_fn=params_fn)
     one = realtime.RealtimeController(ctrl, ep, params_fn=params_fn, two_stage=False)
     assert rt._first is not None and one._first is None
+    # The default takes the native active-set kernel where it builds; the XLA one otherwise.
+    assert rt.native == native.available()
+    other = realtime.RealtimeController(ctrl, ep, params_fn=params_fn, native=not rt.native)
 
     @jax.jit
     def ref_step(terms, ep, t, state):
@@ -38,7 +42,7 @@ def test_realtime_two_stages_match_the_jitted_controller():
         return tau, info.status, state
 
     state = ctrl.init_state()
-    full_steps, worst_one, worst_ref = 0, 0.0, 0.0
+    full_steps, worst_one, worst_ref, worst_other = 0, 0.0, 0.0, 0.0
     wrist = np.asarray(rb.dofs(["left_wrist_pitch", "right_wrist_pitch"]))
     saturated = 0
     for _ in range(STEPS):
@@ -47,12 +51,14 @@ def test_realtime_two_stages_match_the_jitted_controller():
         tau = rt.solve(x)
         full_steps += rt.info.full_stage
         tau_one = one.solve(x.copy())
+        tau_other = other.solve(x.copy())
         terms = jax.tree.map(jnp.asarray, dynamics.mujoco_terms(rb, data))
         tau_ref, status_ref, state = ref_step(terms, ep, jnp.asarray(t), state)
         scale = max(1.0, float(np.max(np.abs(tau_ref))))
         worst_one = max(worst_one, float(np.max(np.abs(tau - tau_one))) / scale)
+        worst_other = max(worst_other, float(np.max(np.abs(tau - tau_other))) / scale)
         worst_ref = max(worst_ref, float(np.max(np.abs(tau - np.asarray(tau_ref)))) / scale)
-        assert rt.info.status == one.info.status == int(status_ref)
+        assert rt.info.status == one.info.status == other.info.status == int(status_ref)
         assert not one.info.full_stage
         saturated += bool(np.any(np.abs(np.abs(tau[wrist]) - 1.0) < 1e-6))
         data.ctrl[:] = rb.ctrl_from_tau(tau)
@@ -61,6 +67,8 @@ def test_realtime_two_stages_match_the_jitted_controller():
     assert 0 < full_steps < STEPS // 2, full_steps
     assert saturated > 0
     assert rt.info.status == realtime.cascade.OK
-    # Same cascade compiled three ways: torques agree to round-off (1e-10 relative asserted).
+    # Same cascade compiled four ways (two stages / one, native / XLA active-set kernel, the
+    # jitted controller with the XLA kernel): torques agree to round-off (1e-10 relative).
     assert worst_one <= 1e-10, worst_one
+    assert worst_other <= 1e-10, worst_other
     assert worst_ref <= 1e-10, worst_ref

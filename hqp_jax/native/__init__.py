@@ -45,9 +45,9 @@ import numpy as np
 
 from hqp_jax import qp as qpmod
 
-__all__ = ["NativeBuildError", "available", "build", "solve"]
+__all__ = ["NativeBuildError", "active_set_solve", "available", "build", "solve"]
 
-_SRC = Path(__file__).with_name("admm.cc")
+_SOURCES = tuple(Path(__file__).with_name(f) for f in ("admm.cc", "active_set.cc"))
 # -mprefer-vector-width=256: on AVX-512 CPUs the 512-bit loops were slower on these short
 # (15–45 element) vectors (dev box: 57 -> 45 µs per 15 x 30 solve); x86 only.
 _FLAGS = ("-O3", "-march=native", "-fopenmp-simd", "-fno-math-errno", "-std=c++17", "-shared",
@@ -73,7 +73,7 @@ def _library_path(cxx: str) -> Path:
     from hqp_jax import machine
 
     key = hashlib.sha256()
-    for part in (_SRC.read_bytes(), " ".join(_FLAGS).encode(), cxx.encode(),
+    for part in (*(src.read_bytes() for src in _SOURCES), " ".join(_FLAGS).encode(), cxx.encode(),
                  jaxlib.__version__.encode(), machine.cpu_model().encode()):
         key.update(part)
         key.update(b"\0")
@@ -98,13 +98,16 @@ def build() -> Path:
         lib.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
             out = Path(tmp) / lib.name
-            cmd = [cxx, *_FLAGS, "-isystem", jax.ffi.include_dir(), str(_SRC), "-o", str(out)]
+            cmd = [cxx, *_FLAGS, "-isystem", jax.ffi.include_dir(), *map(str, _SOURCES), "-o",
+                   str(out)]
             proc = subprocess.run(cmd, capture_output=True, text=True)
             if proc.returncode != 0:
                 raise NativeBuildError(f"{' '.join(cmd)} failed:\n{proc.stderr[-4000:]}")
             os.replace(out, lib)  # atomic: a concurrent process sees all of it or nothing
     so = ctypes.cdll.LoadLibrary(str(lib))
-    for name, sym in (("hqp_admm_f64", so.HqpAdmmF64), ("hqp_admm_f32", so.HqpAdmmF32)):
+    for name, sym in (("hqp_admm_f64", so.HqpAdmmF64), ("hqp_admm_f32", so.HqpAdmmF32),
+                      ("hqp_active_set_f64", so.HqpActiveSetF64),
+                      ("hqp_active_set_f32", so.HqpActiveSetF32)):
         jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(sym), platform="cpu")
     return lib
 
@@ -192,3 +195,39 @@ def solve(qp: qpmod.QP, settings: qpmod.ADMMSettings = _DEFAULT,
         NativeBuildError: the kernel could not be built on this machine.
     """
     return _solve(settings, qp, warm)
+
+
+def active_set_solve(
+    qp: qpmod.QP, lower: jax.Array, upper: jax.Array, refine: int | None = None,
+    delta: float = 1e-10, x_ref: jax.Array | None = None,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """:func:`hqp_jax.qp.active_set_solve` as one native CPU kernel (``active_set.cc``).
+
+    Same arguments, defaults, results ``(x, y, certified)`` and certificate; the KKT system is
+    factored over the x block and the held rows only (the other rows are decoupled: ``y = 0``),
+    which changes round-off, not the solution. Forward only: it carries no derivative rule
+    (the cascade's fast path wraps it in its own implicit VJP); ``vmap`` loops in the kernel.
+    """
+    build()
+    dtype = jnp.result_type(*qp)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.result_type(float)
+    P, q, A, l, u = (jnp.asarray(v, dtype) for v in qp)
+    n, m = q.shape[0], l.shape[0]
+    if (q.ndim != 1 or l.shape != (m,) or u.shape != (m,) or P.shape != (n, n)
+            or A.shape != (m, n) or jnp.shape(lower) != (m,) or jnp.shape(upper) != (m,)):
+        raise ValueError(f"one QP per call (vmap for batches): P (n, n), q (n,), A (m, n), "
+                         f"l, u, lower, upper (m,); got P {P.shape}, q {q.shape}, A {A.shape}, "
+                         f"l {l.shape}, u {u.shape}")
+    f64 = jnp.finfo(dtype).bits >= 64
+    if refine is None:
+        refine = 1 if f64 else 3
+    xr = jnp.zeros(n, dtype) if x_ref is None else jnp.asarray(x_ref, dtype)
+    name = "hqp_active_set_f64" if f64 else "hqp_active_set_f32"
+    call = jax.ffi.ffi_call(name, (jax.ShapeDtypeStruct((n,), dtype),
+                                   jax.ShapeDtypeStruct((m,), dtype),
+                                   jax.ShapeDtypeStruct((), jnp.int32)),
+                            vmap_method="broadcast_all")
+    x, y, ok = call(P, q, A, l, u, jnp.asarray(lower, jnp.int32), jnp.asarray(upper, jnp.int32),
+                    xr, refine=np.int64(refine), delta=np.float64(delta))
+    return x, y, ok != 0
