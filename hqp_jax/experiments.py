@@ -67,8 +67,9 @@ def _robot():
 
 
 @functools.cache
-def _runner(formulation: str, nullspace: bool):
-    """(ctrl, RealtimeController) compiled once per formulation and hierarchy."""
+def _runner(formulation: str, nullspace: bool, native: bool | None = None):
+    """(ctrl, RealtimeController) compiled once per formulation, hierarchy and choice of the
+    active-set kernel (``native``: see :class:`~hqp_jax.realtime.RealtimeController`)."""
     rb = _robot()
     if nullspace:
         yaw = ("left_shoulder_yaw", "right_shoulder_yaw")
@@ -81,7 +82,7 @@ def _runner(formulation: str, nullspace: bool):
     terms = realtime.dynamics.mujoco_terms(rb, data)
     terms = jax.tree.map(lambda a: jnp.asarray(np.copy(a)), terms)
     ep = _experiment_params(ctrl, terms, amplitude=0.0, angle=0.0)
-    rt = realtime.RealtimeController(ctrl, ep, params_fn=_params_fn(ctrl))
+    rt = realtime.RealtimeController(ctrl, ep, params_fn=_params_fn(ctrl), native=native)
     return ctrl, rt
 
 

@@ -96,6 +96,9 @@ def parse_args(argv=None):
     p.add_argument("--cpu", type=int, default=None,
                    help="pin the process to this CPU before JAX starts (default: the highest "
                         "available, as a real-time loop runs; -1: no pinning)")
+    p.add_argument("--active-set", choices=("auto", "native", "xla"), default="auto",
+                   help="the levels' warm active-set kernel: hqp_jax.native's C++ one, the XLA "
+                        "one, or auto (native where it builds: RealtimeController's default)")
     p.add_argument("--quiet-box", action="store_true",
                    help="state in the JSON that no other load ran (else: measured loadavg)")
     a = p.parse_args(argv)
@@ -130,7 +133,8 @@ def machine_info(quiet_box: bool) -> dict:
 # The timed loop
 
 
-def run_method(meth: str, steps: int, ref_every: int, duration: float) -> dict:
+def run_method(meth: str, steps: int, ref_every: int, duration: float,
+               native: bool | None = None) -> dict:
     """Warm up, reset, then time ``steps`` consecutive tracking steps of one formulation.
 
     Returns controller / full-step durations (ns), the tracking error and, for rhqp, the stored
@@ -144,7 +148,7 @@ def run_method(meth: str, steps: int, ref_every: int, duration: float) -> dict:
 
     rb = experiments._robot()
     m = rb.model
-    ctrl, rt = experiments._runner(meth, False)
+    ctrl, rt = experiments._runner(meth, False, native)
     data = experiments._home_data(rb)
     terms0 = jax.tree.map(lambda a: jnp.asarray(np.copy(a)), dynamics.mujoco_terms(rb, data))
     # The experiment of experiments.tracking with the paper's 4 s loop, repeated periodically
@@ -408,6 +412,9 @@ def table(report: dict) -> str:
     stages = [f"{m} {report[m]['n_full_stage']}" for m in ("rhqp", "hqp", "osf") if m in report]
     lines.append("steps that also ran the full cascade (a level's warm candidate not certified): "
                  + ", ".join(stages))
+    kern = [f"{m} {'native' if report[m].get('native_active_set') else 'xla'}"
+            for m in ("rhqp", "hqp", "osf") if m in report]
+    lines.append("warm active-set kernel: " + ", ".join(kern))
     ref = report.get("reference", {})
     if ref:
         lines.append("reference cascades from Python (all levels), µs; rel. Δτ vs ours:")
@@ -444,19 +451,21 @@ def main(argv=None) -> int:
 
     report: dict = {"machine": {**machine_info(a.quiet_box), "pinned_cpu": pinned},
                     "args": {"steps": a.steps, "methods": a.methods, "ref_every": a.ref_every,
-                             "duration_s": a.duration,
+                             "duration_s": a.duration, "active_set": a.active_set,
                              "ref_solvers": a.ref_solvers, "warmup": WARMUP}}
     results = {}
     for meth in a.methods:
         print(f"[bench_cpu] {meth}: compiling + {a.steps} steps ...", flush=True)
-        r = run_method(meth, a.steps, a.ref_every if meth == "rhqp" else 0, a.duration)
+        native = {"auto": None, "native": True, "xla": False}[a.active_set]
+        r = run_method(meth, a.steps, a.ref_every if meth == "rhqp" else 0, a.duration, native)
         results[meth] = r
         report[meth] = {"controller": stats_us(r["t_ctrl"]), "full_step": stats_us(r["t_full"]),
                         "compile_s": float(r["rt"].compile_s),
                         "tracking_max_err_mm": r["tracking_max_err_mm"],
                         "tracking_rms_err_mm": r["tracking_rms_err_mm"],
                         "n_status_not_ok": r["n_status_not_ok"],
-                        "n_full_stage": r["n_full_stage"]}
+                        "n_full_stage": r["n_full_stage"],
+                        "native_active_set": bool(r["rt"].native)}
     if "rhqp" in results and results["rhqp"]["refs"] and a.ref_solvers:
         print(f"[bench_cpu] reference cascades on {len(results['rhqp']['refs'])} states ...",
               flush=True)
