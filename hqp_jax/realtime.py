@@ -26,6 +26,11 @@ their fallback never runs. On a step that does need the interior point the first
 wasted (~270 µs): where active bounds change on many steps and the worst case matters more than
 the median, ``RealtimeController(..., two_stage=False)`` compiles the full cascade only.
 
+The levels' warm active-set step runs in the C++ kernel of
+:func:`hqp_jax.native.active_set_solve` where it builds (``native=None``, the default;
+``rt.native`` says which ran): one kernel per level instead of ~70 XLA:CPU kernels, rHQP p50
+266 → 210 µs on the dev CPU, the same certificates and torques to 1e-10.
+
 ``params_fn(params, t) -> Params`` (optional) evaluates time-varying references (e.g. the
 tracking splines of :mod:`hqp_jax.scenarios`) *inside* the compiled function, so the per-step
 input stays a single array ``(terms, t)``. New gains / targets / limits are set with
