@@ -2,6 +2,7 @@
 
 Also, for the suite's wall time on a 2-core CPU (CI):
 
+* the native C++ kernels built into a per-session temporary folder (``HQP_JAX_NATIVE_CACHE``);
 * a persistent JAX compilation cache in a per-session temporary folder (``JAX_*`` variables,
   so the subprocesses the tests start share it too): a computation compiled again — the same
   cascade jitted by another test, a script run twice — is loaded instead of recompiled
@@ -25,6 +26,11 @@ _OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ
 if _OWN_CACHE:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="hqp_jax_test_cache_")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+# The native kernels (hqp_jax.native) are compiled once per session into a fresh folder, so
+# the suite always exercises the build a fresh machine does (not a kernel cached earlier).
+_OWN_NATIVE = "HQP_JAX_NATIVE_CACHE" not in os.environ
+if _OWN_NATIVE:
+    os.environ["HQP_JAX_NATIVE_CACHE"] = tempfile.mkdtemp(prefix="hqp_jax_test_native_")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
 import background  # noqa: E402
@@ -75,6 +81,8 @@ def pytest_sessionfinish(session, exitstatus):
     shutil.rmtree(_BG_DIR, ignore_errors=True)
     if _OWN_CACHE:
         shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
+    if _OWN_NATIVE:
+        shutil.rmtree(os.environ["HQP_JAX_NATIVE_CACHE"], ignore_errors=True)
 
 
 @pytest.fixture
