@@ -48,6 +48,7 @@ from hqp_jax import qp as qpmod
 __all__ = ["NativeBuildError", "active_set_solve", "available", "build", "solve"]
 
 _SOURCES = tuple(Path(__file__).with_name(f) for f in ("admm.cc", "active_set.cc"))
+_HEADERS = (Path(__file__).with_name("common.h"),)
 # -mprefer-vector-width=256: on AVX-512 CPUs the 512-bit loops were slower on these short
 # (15–45 element) vectors (dev box: 57 -> 45 µs per 15 x 30 solve); x86 only.
 _FLAGS = ("-O3", "-march=native", "-fopenmp-simd", "-fno-math-errno", "-std=c++17", "-shared",
@@ -73,7 +74,8 @@ def _library_path(cxx: str) -> Path:
     from hqp_jax import machine
 
     key = hashlib.sha256()
-    for part in (*(src.read_bytes() for src in _SOURCES), " ".join(_FLAGS).encode(), cxx.encode(),
+    for part in (*(f.read_bytes() for f in _SOURCES + _HEADERS), " ".join(_FLAGS).encode(),
+                 cxx.encode(),
                  jaxlib.__version__.encode(), machine.cpu_model().encode()):
         key.update(part)
         key.update(b"\0")
@@ -135,19 +137,26 @@ def _attrs(settings: qpmod.ADMMSettings) -> dict:
     )
 
 
-def _solve_fwd_only(settings: qpmod.ADMMSettings, qp: qpmod.QP,
-                    warm: qpmod.QPState | None) -> qpmod.QPSolution:
-    build()
+def _one_qp(qp: qpmod.QP, *masks) -> tuple[qpmod.QP, object, int, int]:
+    """``(qp in a common float dtype, dtype, n, m)``; raises unless ``qp`` (and every (m,)
+    array of ``masks``) is one problem: P (n, n), q (n,), A (m, n), l, u (m,)."""
     dtype = jnp.result_type(*qp)
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.result_type(float)
     P, q, A, l, u = (jnp.asarray(v, dtype) for v in qp)
-    n, m = q.shape[0], l.shape[0]
+    n, m = (q.shape[0] if q.ndim else 0), (l.shape[0] if l.ndim else 0)
     if (q.ndim != 1 or l.shape != (m,) or u.shape != (m,) or P.shape != (n, n)
-            or A.shape != (m, n)):
+            or A.shape != (m, n) or any(jnp.shape(k) != (m,) for k in masks)):
         raise ValueError(f"one QP per call (vmap for batches): P (n, n), q (n,), A (m, n), "
-                         f"l, u (m,); got P {P.shape}, q {q.shape}, A {A.shape}, l {l.shape}, "
-                         f"u {u.shape}")
+                         f"l, u (m,){', lower, upper (m,)' if masks else ''}; got P {P.shape}, "
+                         f"q {q.shape}, A {A.shape}, l {l.shape}, u {u.shape}")
+    return qpmod.QP(P, q, A, l, u), dtype, n, m
+
+
+def _solve_fwd_only(settings: qpmod.ADMMSettings, qp: qpmod.QP,
+                    warm: qpmod.QPState | None) -> qpmod.QPSolution:
+    build()
+    (P, q, A, l, u), dtype, n, m = _one_qp(qp)
     if warm is None:
         warm = qpmod.QPState(jnp.zeros(n, dtype), jnp.zeros(m, dtype), jnp.zeros(m, dtype))
     x0, z0, y0 = (jnp.asarray(v, dtype) for v in warm)
@@ -209,16 +218,7 @@ def active_set_solve(
     (the cascade's fast path wraps it in its own implicit VJP); ``vmap`` loops in the kernel.
     """
     build()
-    dtype = jnp.result_type(*qp)
-    if not jnp.issubdtype(dtype, jnp.floating):
-        dtype = jnp.result_type(float)
-    P, q, A, l, u = (jnp.asarray(v, dtype) for v in qp)
-    n, m = q.shape[0], l.shape[0]
-    if (q.ndim != 1 or l.shape != (m,) or u.shape != (m,) or P.shape != (n, n)
-            or A.shape != (m, n) or jnp.shape(lower) != (m,) or jnp.shape(upper) != (m,)):
-        raise ValueError(f"one QP per call (vmap for batches): P (n, n), q (n,), A (m, n), "
-                         f"l, u, lower, upper (m,); got P {P.shape}, q {q.shape}, A {A.shape}, "
-                         f"l {l.shape}, u {u.shape}")
+    (P, q, A, l, u), dtype, n, m = _one_qp(qp, lower, upper)
     f64 = jnp.finfo(dtype).bits >= 64
     if refine is None:
         refine = 1 if f64 else 3

@@ -19,23 +19,20 @@
 #include <cstdint>
 #include <limits>
 #include <memory>
+#include <string>
 #include <vector>
 
+#include "common.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
 
 namespace {
 
-constexpr double kInfBound = 1e20;
+using hqp_native::dot;
+using hqp_native::inf_norm;
+using hqp_native::kInfBound;
 
-template <typename T>
-T dot(const T* a, const T* b, int k) {
-  T s = 0;
-#pragma omp simd reduction(+ : s)
-  for (int i = 0; i < k; ++i) s += a[i] * b[i];
-  return s;
-}
 
 // In-place LU with partial pivoting of the (k, k) row-major K (LAPACK getrf's algorithm);
 // piv[i] = the row swapped with row i at step i. A zero pivot leaves inf/NaN in the solve,
@@ -71,14 +68,6 @@ void lu_solve(const T* LU, const int* piv, T* v, int k) {
   for (int i = 0; i < k; ++i) v[i] -= dot(LU + i * k, v, i);
   for (int i = k - 1; i >= 0; --i) v[i] = (v[i] - dot(LU + i * k + i + 1, v + i + 1, k - i - 1)) /
                                           LU[i * k + i];
-}
-
-template <typename T>
-T inf_norm(const T* v, int k) {
-  T r = 0;
-#pragma omp simd reduction(max : r)
-  for (int i = 0; i < k; ++i) r = std::max(r, std::abs(v[i]));
-  return r;
 }
 
 template <typename T>
@@ -195,21 +184,17 @@ ffi::Error ActiveSetImpl(ffi::Buffer<DT> P, ffi::Buffer<DT> q, ffi::Buffer<DT> A
                          ffi::ResultBuffer<DT> x, ffi::ResultBuffer<DT> y,
                          ffi::ResultBuffer<ffi::S32> ok, int64_t refine, double delta) {
   using T = ffi::NativeType<DT>;
-  auto qd = q.dimensions();
-  auto ld = l.dimensions();
-  if (qd.size() < 1 || ld.size() < 1) return ffi::Error::InvalidArgument("q, l need >= 1 dim");
-  const int n = static_cast<int>(qd.back());
-  const int m = static_cast<int>(ld.back());
-  if (n <= 0) return ffi::Error::InvalidArgument("n must be >= 1");
-  const int64_t batch = static_cast<int64_t>(q.element_count()) / n;
-  if (static_cast<int64_t>(P.element_count()) != batch * n * n ||
-      static_cast<int64_t>(A.element_count()) != batch * m * n ||
-      static_cast<int64_t>(l.element_count()) != batch * m ||
-      static_cast<int64_t>(u.element_count()) != batch * m ||
-      static_cast<int64_t>(lower.element_count()) != batch * m ||
-      static_cast<int64_t>(upper.element_count()) != batch * m ||
-      static_cast<int64_t>(x_ref.element_count()) != batch * n)
-    return ffi::Error::InvalidArgument("hqp_active_set: inconsistent buffer sizes");
+  hqp_native::Sizes sz;
+  const char* err = nullptr;
+  if (!hqp_native::batch_sizes(q.dimensions(), q.element_count(), l.dimensions(),
+                               {{P.element_count(), 'P'}, {A.element_count(), 'A'},
+                                {l.element_count(), 'm'}, {u.element_count(), 'm'},
+                                {lower.element_count(), 'm'}, {upper.element_count(), 'm'},
+                                {x_ref.element_count(), 'n'}},
+                               &sz, &err))
+    return ffi::Error::InvalidArgument(std::string("hqp_active_set: ") + err);
+  const int n = sz.n, m = sz.m;
+  const int64_t batch = sz.batch;
   thread_local std::unique_ptr<ActiveSet<T>> cache;
   if (!cache || !cache->matches(n, m)) cache = std::make_unique<ActiveSet<T>>(n, m);
   for (int64_t b = 0; b < batch; ++b)

@@ -17,38 +17,27 @@
 #include <cstring>
 #include <limits>
 #include <memory>
+#include <string>
 #include <vector>
 
+#include "common.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
 
 namespace {
 
+using hqp_native::dot;
+using hqp_native::inf_norm;
+using hqp_native::kInfBound;
+
 constexpr int kSolved = 0, kMaxIter = 1, kPrimalInf = 2, kDualInf = 3, kNonFinite = 4;
-constexpr double kInfBound = 1e20;
 
 struct Settings {
   int64_t iters, ruiz_iters, polish, polish_iters, polish_rounds;
   double rho, rho_eq_scale, rho_min, sigma, alpha, polish_rho, polish_delta;
   double eps_abs, eps_rel, eps_prim_inf, eps_dual_inf;
 };
-
-template <typename T>
-T inf_norm(const T* v, int k) {
-  T r = 0;
-#pragma omp simd reduction(max : r)
-  for (int i = 0; i < k; ++i) r = std::max(r, std::abs(v[i]));
-  return r;
-}
-
-template <typename T>
-T dot(const T* a, const T* b, int k) {
-  T s = 0;
-#pragma omp simd reduction(+ : s)
-  for (int i = 0; i < k; ++i) s += a[i] * b[i];
-  return s;
-}
 
 template <typename T>
 T clip_scale(T s) {  // OSQP: norms below 1e-4 mean an empty row / column
@@ -533,21 +522,17 @@ ffi::Error AdmmImpl(ffi::Buffer<DT> P, ffi::Buffer<DT> q, ffi::Buffer<DT> A, ffi
                     double polish_rho, double polish_delta, double eps_abs, double eps_rel,
                     double eps_prim_inf, double eps_dual_inf) {
   using T = ffi::NativeType<DT>;
-  auto qd = q.dimensions();
-  auto ld = l.dimensions();
-  if (qd.size() < 1 || ld.size() < 1) return ffi::Error::InvalidArgument("q, l need >= 1 dim");
-  const int n = static_cast<int>(qd.back());
-  const int m = static_cast<int>(ld.back());
-  if (n <= 0) return ffi::Error::InvalidArgument("n must be >= 1");
-  const int64_t batch = static_cast<int64_t>(q.element_count()) / n;
-  if (static_cast<int64_t>(P.element_count()) != batch * n * n ||
-      static_cast<int64_t>(A.element_count()) != batch * m * n ||
-      static_cast<int64_t>(l.element_count()) != batch * m ||
-      static_cast<int64_t>(u.element_count()) != batch * m ||
-      static_cast<int64_t>(x0.element_count()) != batch * n ||
-      static_cast<int64_t>(z0.element_count()) != batch * m ||
-      static_cast<int64_t>(y0.element_count()) != batch * m)
-    return ffi::Error::InvalidArgument("hqp_admm: inconsistent buffer sizes");
+  hqp_native::Sizes sz;
+  const char* err = nullptr;
+  if (!hqp_native::batch_sizes(q.dimensions(), q.element_count(), l.dimensions(),
+                               {{P.element_count(), 'P'}, {A.element_count(), 'A'},
+                                {l.element_count(), 'm'}, {u.element_count(), 'm'},
+                                {x0.element_count(), 'n'}, {z0.element_count(), 'm'},
+                                {y0.element_count(), 'm'}},
+                               &sz, &err))
+    return ffi::Error::InvalidArgument(std::string("hqp_admm: ") + err);
+  const int n = sz.n, m = sz.m;
+  const int64_t batch = sz.batch;
   const Settings s{iters,  ruiz_iters,   polish,  polish_iters, polish_rounds, rho,
                    rho_eq_scale, rho_min, sigma, alpha,        polish_rho,    polish_delta,
                    eps_abs, eps_rel, eps_prim_inf, eps_dual_inf};
