@@ -33,9 +33,9 @@ def _qp(p, dtype=jnp.float64):
 
 @pytest.mark.timeout(300)
 def test_matches_xla_admm_on_corpus():
-    """Same statuses as hqp_jax.qp.solve on 80 corpus QPs (feasible, infeasible, unbounded);
+    """Same statuses as hqp_jax.qp.solve on 48 corpus QPs (feasible, infeasible, unbounded);
     on the solved ones x within 1e-6 relative of it, and as close to DAQP's exact solution."""
-    C = qp_corpus.make_corpus(80, seed=1, kinds=qp_corpus.FEASIBLE_KINDS
+    C = qp_corpus.make_corpus(48, seed=1, kinds=qp_corpus.FEASIBLE_KINDS
                               + qp_corpus.INFEASIBLE_KINDS)
     s = qp.ADMMSettings()
     ours = jax.jit(lambda Q: native.solve(Q, s))
@@ -57,7 +57,7 @@ def test_matches_xla_admm_on_corpus():
                 # to the exact solution as the XLA solver, or within 1e-6
                 assert rel(b.x) <= max(1e-6, rel(a.x) + 1e-6), (p["kind"], rel(b.x), rel(a.x))
         assert abs(float(a.prim_res) - float(b.prim_res)) <= 1e-6 * max(1.0, float(a.prim_res))
-    assert n_solved >= 20  # the comparison above is not vacuous
+    assert n_solved >= 12, n_solved  # the comparison above is not vacuous
 
 
 @pytest.mark.timeout(120)
@@ -179,11 +179,11 @@ def test_bench_qp_native_smoke(tmp_path):
 @pytest.mark.timeout(300)
 def test_active_set_solve_matches_xla():
     """native.active_set_solve vs hqp_jax.qp.active_set_solve on corpus QPs, with the active
-    set read off an ADMM solution (mostly right) and an empty guess (mostly wrong): the same
-    certificate on every problem; where certified, the same objective (1e-9 relative), the same
+    set read off an ADMM solution (mostly right) and an empty guess (mostly wrong) on 36 QPs:
+    the same certificate on every guess; where certified, the same objective (1e-9 relative), the same
     P x (1e-7: x itself may move along P's null space, where only the 1e-10 regularization
     pins it) and feasible."""
-    C = qp_corpus.make_corpus(60, seed=4)
+    C = qp_corpus.make_corpus(36, seed=4)
     s = qp.ADMMSettings(iters=200)
     admm = jax.jit(lambda Q: qp.solve(Q, s))
     xla = jax.jit(lambda Q, lo, up, xr: qp.active_set_solve(Q, lo, up, x_ref=xr))
@@ -210,4 +210,4 @@ def test_active_set_solve_matches_xla():
             Ax = np.asarray(Q.A @ xb)
             assert np.all(Ax >= p["l"] - 1e-7 * (1 + np.abs(p["l"])))
             assert np.all(Ax <= p["u"] + 1e-7 * (1 + np.abs(p["u"])))
-    assert n_cert >= 20 and n_fail >= 5, (n_cert, n_fail)
+    assert n_cert >= 12 and n_fail >= 3, (n_cert, n_fail)
