@@ -178,11 +178,11 @@ def test_bench_qp_native_smoke(tmp_path):
 
 @pytest.mark.timeout(300)
 def test_active_set_solve_matches_xla():
-    """native.active_set_solve vs hqp_jax.qp.active_set_solve on corpus QPs, with the active
-    set read off an ADMM solution (mostly right) and an empty guess (mostly wrong) on 36 QPs:
-    the same certificate on every guess; where certified, the same objective (1e-9 relative), the same
-    P x (1e-7: x itself may move along P's null space, where only the 1e-10 regularization
-    pins it) and feasible."""
+    """native.active_set_solve vs hqp_jax.qp.active_set_solve on 36 corpus QPs, with the
+    active set read off an ADMM solution (mostly right) and an empty guess (mostly wrong): the
+    same certificate on every guess; where certified, the same objective (1e-9 relative), the
+    same P x (1e-7: x itself may move along P's null space, where only the 1e-10
+    regularization pins it) and feasible."""
     C = qp_corpus.make_corpus(36, seed=4)
     s = qp.ADMMSettings(iters=200)
     admm = jax.jit(lambda Q: qp.solve(Q, s))
