@@ -435,9 +435,10 @@ def _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y, z_ref):
     if use_native:
         from hqp_jax import native  # the C++ kernel is built on first use
 
-        zc, yc, ok = native.active_set_solve(problem, warm_y < -thr, warm_y > thr, x_ref=z_ref)
+        solve_as = native.active_set_solve
     else:
-        zc, yc, ok = qpsolve.active_set_solve(problem, warm_y < -thr, warm_y > thr, x_ref=z_ref)
+        solve_as = qpsolve.active_set_solve
+    zc, yc, ok = solve_as(problem, warm_y < -thr, warm_y > thr, x_ref=z_ref)
 
     def fast_sol():
         zcl, prim, dual, _, _ = qpsolve._evaluate(problem, zc, yc)

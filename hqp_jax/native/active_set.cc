@@ -76,8 +76,8 @@ class ActiveSet {
   ActiveSet(int n, int m) : n_(n), m_(m) {
     const int N = n + m;
     K_.resize(size_t(N) * N), K0_.resize(size_t(N) * N), piv_.resize(N), rows_.resize(m);
-    rhs_.resize(N), w_.resize(N), r_.resize(N), P_.resize(size_t(n) * n), Ax_.resize(m),
-        g_.resize(n), aty_.resize(n), y_.resize(m), lo_.resize(m), up_.resize(m), b_.resize(m);
+    rhs_.resize(N), w_.resize(N), r_.resize(N), P_.resize(size_t(n) * n), g_.resize(n);
+    aty_.resize(n), y_.resize(m), lo_.resize(m), up_.resize(m), b_.resize(m);
   }
   bool matches(int n, int m) const { return n == n_ && m == m_; }
 
@@ -172,7 +172,7 @@ class ActiveSet {
 
  private:
   int n_, m_;
-  std::vector<T> K_, K0_, rhs_, w_, r_, P_, Ax_, g_, aty_, y_, b_;
+  std::vector<T> K_, K0_, rhs_, w_, r_, P_, g_, aty_, y_, b_;
   std::vector<int> piv_, rows_;
   std::vector<char> lo_, up_;
 };
