@@ -114,6 +114,13 @@ class CascadeConfig:
             to ~1e-7 relative, an equally optimal point) instead of the ~70 XLA:CPU kernels of
             :func:`hqp_jax.qp.active_set_solve`. The real-time controller's default where the
             kernel builds. Not for GPUs (no kernel there).
+        held_capacity: most bound rows the fast path's KKT system holds (static):
+            :func:`hqp_jax.qp.active_set_solve` gathers the held rows into this many slots,
+            so its factorization has size ``n_x + held_capacity`` instead of ``n_x + rows``
+            (rhqp: 30 instead of 45). ``None`` (default): ``n_x``, the most independent rows
+            a level can hold; a warm guess holding more is not certified and takes the
+            interior point. Smaller values are cheaper still (the factorization is most of a
+            GPU step's cascade) and fall back more often; ≥ rows keeps every row.
         rank_tol: eigenvalue threshold (relative to the largest) of the row-normalized Gram
             matrix below which a direction counts as free (null space).
         freeze_tol: a bound row is frozen for lower levels when its multiplier exceeds
@@ -135,6 +142,7 @@ class CascadeConfig:
     fallback_capacity: float = 1 / 16
     fallback: bool = True
     native: bool = False
+    held_capacity: int | None = None
     rank_tol: float = 1e-11
     freeze_tol: float = 1e-7
     active_tol: float = 1e-6
@@ -164,6 +172,10 @@ class CascadeConfig:
                 f"fallback_capacity must lie in (0, 1], got {self.fallback_capacity!r}")
         if not isinstance(self.native, bool):
             raise TypeError(f"native must be a bool, got {self.native!r}")
+        if self.held_capacity is not None and not (
+                isinstance(self.held_capacity, int) and self.held_capacity >= 1):
+            raise ValueError(f"held_capacity must be None or an int >= 1, "
+                             f"got {self.held_capacity!r}")
         if not self.fallback and not self.fast_path_everywhere:
             raise ValueError("fallback=False needs warm_active_set=True and interior-point "
                              "settings for every level (it drops the interior point's fallback "
@@ -377,12 +389,26 @@ def _null_basis_normalized_jvp(rank_tol, primals, tangents):
     return (Z, mask), (dZ, jnp.zeros_like(mask))
 
 
+class _FastPath(NamedTuple):
+    """Static configuration of a level's warm active-set fast path (see :class:`CascadeConfig`
+    for each field); hashable, so it travels as a static argument of the custom VJP."""
+
+    axis: str | None = None
+    fallback_capacity: float = 1.0
+    fallback: bool = True
+    native: bool = False
+    held_capacity: int | None = None
+
+
+_PLAIN = _FastPath()
+
+
 def _reduced_solve(P, q, C, lo, hi, x0, Z, warm_x, warm_y, settings, eq_rows=(), fast=False,
-                   batch=(None, 1.0, True, False)):
+                   batch=_PLAIN):
     """Solve min ½xᵀPx + qᵀx s.t. lo ≤ C x ≤ hi over x = x0 + Z z; returns (x, sol).
 
     ``eq_rows`` (static) are the equality rows (the dynamics rows of hqp); ``batch`` (static)
-    is ``(batch_axis, fallback_capacity, fallback, native)`` of the fast path."""
+    is the fast path's :class:`_FastPath`."""
     Pz = Z.T @ P @ Z
     Pz = 0.5 * (Pz + Pz.T)
     qz = Z.T @ (P @ x0 + q)
@@ -426,19 +452,19 @@ def _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y, z_ref):
     non-zero multiplier), solved exactly and certified by the KKT conditions; the interior
     point runs only when the certificate fails (``lax.cond``: on a single instance only the
     taken branch runs; under a plain vmap both do and the result is selected; under a vmap
-    over the named ``batch`` axis only the failed envs, see :func:`_compacted_fallback`).
-    With ``fallback`` False (``batch[2]``) the candidate is returned whether certified or not
+    over the named ``batch.axis`` only the failed envs, see :func:`_compacted_fallback`).
+    With ``batch.fallback`` False the candidate is returned whether certified or not
     (``polished`` = certified, status ``MAX_ITER`` when not)."""
     f64 = jnp.finfo(problem.q.dtype).bits >= 64
     thr = (1e-9 if f64 else 1e-4) * (1.0 + jnp.max(jnp.abs(warm_y)))
-    axis, capacity, fallback, use_native = batch
-    if use_native:
+    lower, upper = warm_y < -thr, warm_y > thr
+    if batch.native:
         from hqp_jax import native  # the C++ kernel is built on first use
 
-        solve_as = native.active_set_solve
+        zc, yc, ok = native.active_set_solve(problem, lower, upper, x_ref=z_ref)
     else:
-        solve_as = qpsolve.active_set_solve
-    zc, yc, ok = solve_as(problem, warm_y < -thr, warm_y > thr, x_ref=z_ref)
+        cap = problem.q.shape[0] if batch.held_capacity is None else batch.held_capacity
+        zc, yc, ok = qpsolve.active_set_solve(problem, lower, upper, x_ref=z_ref, capacity=cap)
 
     def fast_sol():
         zcl, prim, dual, _, _ = qpsolve._evaluate(problem, zc, yc)
@@ -450,12 +476,12 @@ def _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y, z_ref):
         # interior point's own polish.
         return ipm.solve(pr, settings, w, eq_rows=eq_rows)._replace(polished=jnp.asarray(False))
 
-    if not fallback:
+    if not batch.fallback:
         status = jnp.where(ok, qpsolve.SOLVED, qpsolve.MAX_ITER).astype(jnp.int32)
         return fast_sol()._replace(status=status, polished=ok)
-    if axis is None:
+    if batch.axis is None:
         return jax.lax.cond(ok, fast_sol, lambda: full(problem, warm))
-    slow = _compacted_fallback(full, axis, capacity, ok, (problem, warm))
+    slow = _compacted_fallback(full, batch.axis, batch.fallback_capacity, ok, (problem, warm))
     return jax.tree.map(lambda f, s: jnp.where(ok, f, s), fast_sol(), slow)
 
 
@@ -645,7 +671,8 @@ def _hierarchy(config, terms, levels, bounds, state, L, Minv):
     infos, xs, ys = [], [], []
     eq_mask = jnp.asarray(lay.rows_eq)
     eq_rows = tuple(i for i, e in enumerate(lay.rows_eq) if e)
-    batch = (config.batch_axis, config.fallback_capacity, config.fallback, config.native)
+    batch = _FastPath(config.batch_axis, config.fallback_capacity, config.fallback,
+                      config.native, config.held_capacity)
     # hqp's dynamics rows are equality rows of level 1 only; below, they join the pins like
     # every achieved task value, so their rank in the reduced space is decided by the same
     # null-space threshold as in rhqp. Kept as equality rows there, they became numerically

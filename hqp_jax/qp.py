@@ -637,7 +637,7 @@ def warm_state(sol: QPSolution) -> QPState:
 @precision.highest
 def active_set_solve(
     qp: QP, lower: Array, upper: Array, refine: int | None = None, delta: float = 1e-10,
-    x_ref: Array | None = None,
+    x_ref: Array | None = None, capacity: int | None = None,
 ) -> tuple[Array, Array, Array]:
     """Solve the QP on a *guessed* active set and certify the result.
 
@@ -661,6 +661,12 @@ def active_set_solve(
             space) the candidate keeps ``x_ref``'s component along them: with the previous
             control step's solution there, the candidate stays feasible where the minimum-norm
             point would cross a bound (measured on hard states: see ``cascade``).
+        capacity: static; at most this many held rows enter the KKT system, which then has
+            size ``n + capacity`` instead of ``n + m`` (the held rows are gathered in order,
+            the inactive rows, decoupled anyway, are left out). A guess holding more rows is
+            not certified. ``None``: all m rows (no gather). At most ``n`` independent rows
+            can be held, so ``capacity = n`` loses only guesses with dependent held rows; on
+            a GPU the smaller factorization is most of the fast path's cost.
 
     Returns:
         (x, y, certified): the candidate, its multipliers (OSQP sign convention) and whether
@@ -677,10 +683,21 @@ def active_set_solve(
     eq = (l == u) & l_fin & u_fin
     lower = (lower | eq) & l_fin
     upper = upper & u_fin & ~lower
-    act = (lower | upper).astype(dtype)
+    held = lower | upper
+    act = held.astype(dtype)
     b = jnp.where(lower, jnp.where(l_fin, l, 0.0), jnp.where(upper, jnp.where(u_fin, u, 0.0), 0.0))
     scale = jnp.maximum(1.0, jnp.maximum(_inf_norm(P), _inf_norm(A)))
-    Aw = act[:, None] * A
+    m = A.shape[0]
+    compact = capacity is not None and capacity < m
+    if compact:
+        # The held rows, in order, in ``capacity`` slots; empty slots index row m (zero row).
+        idx = jnp.nonzero(held, size=capacity, fill_value=m)[0]
+        fits = jnp.sum(held) <= capacity
+        Aw = jnp.take(A, idx, axis=0, mode="fill", fill_value=0.0)
+        b = jnp.take(b, idx, mode="fill", fill_value=0.0)
+        act = (idx < m).astype(dtype)
+    else:
+        Aw = act[:, None] * A
     K0 = jnp.block([[P, Aw.T], [Aw, -jnp.diag(1.0 - act)]])
     # float32: a relative 1e-10 is below ε, and P (a level's GᵀG) is singular on the null space
     # of its task rows, so the pivots would be round-off and the candidate x garbage along it
@@ -695,6 +712,8 @@ def active_set_solve(
     for _ in range(refine):
         w = w + jax.scipy.linalg.lu_solve(lu, rhs - K0 @ w)
     x, y = w[:n], act * w[n:]
+    if compact:
+        y = jnp.zeros(m + 1, dtype).at[idx].set(y)[:m]
     Ax = A @ x
     rs = 1.0 + jnp.maximum(_inf_norm(jnp.where(l_fin, l, 0.0)), _inf_norm(jnp.where(u_fin, u, 0.0)))
     feas = jnp.all((Ax >= jnp.where(l_fin, l, -jnp.inf) - tol * rs)
@@ -706,4 +725,6 @@ def active_set_solve(
         jnp.where(upper & ~eq, y >= -tol * dscale, True))
     finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y))
     ok = finite & feas & signs & (dual <= tol * dscale)
+    if compact:
+        ok = ok & fits
     return jnp.where(finite, x, 0.0), jnp.where(finite, y, 0.0), ok

@@ -88,6 +88,8 @@ class Metrics(NamedTuple):
         n_nonfinite_input: () int32, steps whose status has the ``NON_FINITE_INPUT`` bit
             (the cascade returned its fallback torque).
         nonfinite: () bool, a NaN/inf appeared in the state (qpos, qvel) at any step.
+        n_full_solve: () int32, steps where some QP ran its full solver (the interior point
+            or ADMM) because the warm active set was not certified or is off; 0 for osf.
     """
 
     rms_err: jax.Array
@@ -97,6 +99,7 @@ class Metrics(NamedTuple):
     n_not_solved: jax.Array
     n_nonfinite_input: jax.Array
     nonfinite: jax.Array
+    n_full_solve: jax.Array
 
 
 class Rollout(NamedTuple):
@@ -358,6 +361,7 @@ def rollout(
         jnp.zeros((), jnp.int32),  # NON_FINITE_INPUT steps
         jnp.zeros((), bool),  # non-finite state seen
         jnp.zeros((), dtype),  # Σ cost
+        jnp.zeros((), jnp.int32),  # steps with a full solve
     )
 
     def body(carry, k):
@@ -381,7 +385,8 @@ def rollout(
         sat |= (tau <= SAT_FRACTION * lo) & jnp.isfinite(lo)
         status = info.status
         finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
-        s_err, m_err, n_sat, m_prim, n_ns, n_nf, bad, s_cost = acc
+        s_err, m_err, n_sat, m_prim, n_ns, n_nf, bad, s_cost, n_full = acc
+        fast = jnp.stack([li.fast for li in info.levels]) if info.levels else jnp.ones(0, bool)
         if cost is not None:
             s_cost = s_cost + cost(Step(t, terms, tau, p, info, pos_des, rot_des))
         acc = (
@@ -393,6 +398,7 @@ def rollout(
             n_nf + ((status & nonfinite_in) != 0).astype(jnp.int32),
             bad | ~finite,
             s_cost,
+            n_full + (~jnp.all(fast)).astype(jnp.int32),
         )
         # Lazily evaluated recorders: only the requested traces are built.
         k_task = len(ctrl.levels)
@@ -408,8 +414,7 @@ def rollout(
             "ee_err": lambda: err,
             "status": lambda: status,
             "prim_res": lambda: prim.astype(dtype),
-            "fast": lambda: jnp.stack([li.fast for li in info.levels]) if info.levels
-            else jnp.zeros(0, bool),
+            "fast": lambda: fast,
             "slack_norm": lambda: jnp.stack(
                 [jnp.linalg.norm(li.slack) for li in info.levels[:k_task]]
             ) if info.levels else jnp.zeros(k_task, dtype),
@@ -421,7 +426,7 @@ def rollout(
         body = jax.checkpoint(body)
     carry0 = (_SimState.of(d0), state0, acc0)
     (d_end, _, acc), rec = jax.lax.scan(body, carry0, jnp.arange(steps))
-    s_err, m_err, n_sat, m_prim, n_ns, n_nf, bad, s_cost = acc
+    s_err, m_err, n_sat, m_prim, n_ns, n_nf, bad, s_cost, n_full = acc
     bad = bad | ~(jnp.all(jnp.isfinite(d_end.qpos)) & jnp.all(jnp.isfinite(d_end.qvel)))
     metrics = Metrics(
         rms_err=1e3 * _safe_sqrt(s_err / steps),
@@ -431,6 +436,7 @@ def rollout(
         n_not_solved=n_ns,
         n_nonfinite_input=n_nf,
         nonfinite=bad,
+        n_full_solve=n_full,
     )
     return Rollout(traces=rec, metrics=metrics, qpos=d_end.qpos, qvel=d_end.qvel,
                    cost=None if cost is None else s_cost / steps)

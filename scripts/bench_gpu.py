@@ -48,6 +48,9 @@ def parse_args(argv=None):
     p.add_argument("--no-compact", action="store_true",
                    help="CascadeConfig(batch_axis=None): every env runs the interior point "
                         "(default: only the envs whose warm active set failed)")
+    p.add_argument("--held-capacity", type=int, default=None,
+                   help="CascadeConfig.held_capacity: bound rows in the fast path's KKT "
+                        "(default: the decision dimension)")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per measurement (best)")
     p.add_argument("--chunk", type=int, default=None,
                    help="envs per lax.map chunk per device (default: whole batch on GPU, 64 CPU)")
@@ -95,7 +98,8 @@ def main(argv=None) -> int:
             iters=a.admm_iters)
     ctrl = controller.paper_controller(robot, a.formulation, qp=solver,
                                        warm_active_set=not a.no_warm_active_set,
-                                       batch_axis=None if a.no_compact else sim.BATCH_AXIS)
+                                       batch_axis=None if a.no_compact else sim.BATCH_AXIS,
+                                       held_capacity=a.held_capacity)
     ref = sim.home_tracking(ctrl, mx)
     act = np.asarray(robot.act_dof)
     gear = np.asarray(robot.gear)
@@ -117,7 +121,7 @@ def main(argv=None) -> int:
         device=str(devices[0].device_kind), platform=devices[0].platform, n_devices=nd,
         jax=jax.__version__, host=platform.node(), formulation=a.formulation, steps=steps,
         solver=repr(solver), warm_active_set=not a.no_warm_active_set,
-        compacted_fallback=not a.no_compact,
+        compacted_fallback=not a.no_compact, held_capacity=a.held_capacity,
         dtype="float64" if a.x64 else "float32", repeats=a.repeats, results=[],
     )
     print(f"[bench_gpu] {nd} x {info['device']} ({info['platform']}), jax {jax.__version__}, "
@@ -136,14 +140,17 @@ def main(argv=None) -> int:
                     "generated_code_size_in_bytes") if hasattr(ma, k)}
         except Exception:  # noqa: BLE001 - not every backend implements it
             mem = None
-        jax.block_until_ready(compiled(*args))  # warm-up (allocations, autotuning)
+        out = jax.block_until_ready(compiled(*args))  # warm-up (allocations, autotuning)
         best = np.inf
         for _ in range(a.repeats):
             t0 = time.perf_counter()
             jax.block_until_ready(compiled(*args))
             best = min(best, time.perf_counter() - t0)
-        return dict(compile_s=t_compile, run_s=best, env_steps_per_s=batch * steps / best,
-                    memory_analysis=mem)
+        rec = dict(compile_s=t_compile, run_s=best, env_steps_per_s=batch * steps / best,
+                   memory_analysis=mem)
+        if isinstance(out, sim.Rollout):  # how often the interior point ran
+            rec["full_solve_frac"] = float(np.mean(np.asarray(out.metrics.n_full_solve))) / steps
+        return rec
 
     largest = None
     for batch in a.batches:
@@ -183,7 +190,8 @@ def main(argv=None) -> int:
         info["results"].append(row)
         largest = batch
         c = row["controlled"]
-        msg = f"[bench_gpu] batch {batch}: controlled {c['env_steps_per_s']:.3g} env-steps/s"
+        msg = (f"[bench_gpu] batch {batch}: controlled {c['env_steps_per_s']:.3g} env-steps/s "
+               f"(full solves in {c.get('full_solve_frac', float('nan')):.2%} of env-steps)")
         if "physics" in row:
             msg += f", physics {row['physics']['env_steps_per_s']:.3g}"
         print(msg, file=sys.stderr)

@@ -11,7 +11,8 @@ and timed as the median of ``--repeats`` calls after a warm-up call:
 * ``cascade[VARIANT]``: ``cascade.solve`` on those rows for every ``--variants`` entry
   (``ipm`` = default interior point 50 it. + warm active set, ``ipm-compact`` = the same with
   the interior point only for the envs whose warm active set failed, ``ipm-nowarm``,
-  ``ipmN-nowarm`` = N iterations, ``admm``, ``admmN``, ``osf``), ``hqp`` variants with an
+  ``ipmN-nowarm`` = N iterations, ``admm``, ``admmN``, ``osf``; a ``-capK`` suffix sets
+  ``CascadeConfig.held_capacity = K``, ``-cap99`` keeps every row), ``hqp`` variants with an
   ``hqp:`` prefix; each controls the same states twice (a cold step, then timed: the step
   warm-started from the cold step's state, as in a rollout);
 * kernels at the level-QP sizes: ``eigh``, ``cholesky``, ``cho_solve``, ``lu_solve`` of
@@ -63,9 +64,12 @@ def config_of(variant: str) -> tuple[str, dict]:
         return "osf", {}
     from hqp_jax import sim
 
-    warm = not name.endswith("-nowarm")
-    compact = name.endswith("-compact")
-    base = name.removesuffix("-nowarm").removesuffix("-compact")
+    base, *flags = name.split("-")
+    warm = "nowarm" not in flags
+    compact = "compact" in flags
+    caps = [int(f[3:]) for f in flags if f.startswith("cap") and f[3:].isdigit()]
+    if set(flags) - {"nowarm", "compact"} - {f"cap{c}" for c in caps}:
+        raise SystemExit(f"unknown variant {variant!r}")
     if base.startswith("ipm"):
         it = int(base[3:]) if base[3:] else None
         solver = ipm.IPMSettings() if it is None else ipm.IPMSettings(iters=it)
@@ -74,8 +78,10 @@ def config_of(variant: str) -> tuple[str, dict]:
         solver = qp.ADMMSettings() if it is None else qp.ADMMSettings(iters=it)
     else:
         raise SystemExit(f"unknown variant {variant!r}")
-    return formulation, dict(qp=solver, warm_active_set=warm,
-                             batch_axis=sim.BATCH_AXIS if compact else None)
+    kw = dict(qp=solver, warm_active_set=warm, batch_axis=sim.BATCH_AXIS if compact else None)
+    if caps:
+        kw["held_capacity"] = caps[-1]
+    return formulation, kw
 
 
 def main(argv=None) -> int:
@@ -185,6 +191,11 @@ def main(argv=None) -> int:
         q = jnp.asarray(rng.normal(size=(B, n)), dtype)
         lo = -jnp.ones((B, m), dtype)
         problem = qpmod.QP(P=P, q=q, A=A, l=lo, u=-lo)
+        lower = jnp.zeros((B, m), bool).at[:, :3].set(True)  # 3 held rows
+        for cap in (None, 15, 8):
+            timeit(f"active_set level QP (capacity {cap or m})",
+                   jax.vmap(lambda pr, lo, c=cap: qpmod.active_set_solve(
+                       pr, lo, jnp.zeros_like(lo), capacity=c)[0]), problem, lower)
         for it in (50, 20):
             s = ipm.IPMSettings(iters=it)
             timeit(f"ipm level QP ({it} it.)",

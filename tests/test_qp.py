@@ -348,3 +348,41 @@ def test_public_names():
         3,
         4,
     )
+
+
+@pytest.mark.timeout(300)
+def test_active_set_solve_capacity(corpus):
+    """``active_set_solve(capacity=k)`` (the held rows gathered into a KKT system of n + k)
+    against the full (n + m) system, with daqp's exact active set as the guess, on the first 60
+    corpus QPs (float64): with k = n the same certificate on every QP and, where
+    certified, x within 1e-9 of the full system's and the same Aᵀy to 1e-9 relative; with k = 1,
+    a certified guess holding more rows is refused."""
+    C, refs = corpus
+    full = jax.jit(lambda Q, lo, up: qp.active_set_solve(Q, lo, up))
+    capped = jax.jit(lambda Q, lo, up, k: qp.active_set_solve(Q, lo, up, capacity=k),
+                     static_argnums=3)
+    n_cert = n_refused = 0
+    for p, (xr, yr, st) in list(zip(C, refs, strict=True))[:60]:
+        if st != "solved":
+            continue
+        Q = _qp(p)
+        n = p["q"].shape[0]
+        thr = 1e-9 * (1.0 + np.max(np.abs(yr)))
+        lo, up = jnp.asarray(yr < -thr), jnp.asarray(yr > thr)
+        xa, ya, oka = full(Q, lo, up)
+        xb, yb, okb = capped(Q, lo, up, n)
+        held = int(jnp.sum((lo | up) | (Q.l == Q.u)))
+        assert bool(okb) == (bool(oka) and held <= n), p["kind"]
+        if not bool(okb):
+            continue
+        n_cert += 1
+        ysc = 1.0 + float(jnp.max(jnp.abs(ya)))
+        assert _rel(xb, np.asarray(xa)) <= 1e-9, p["kind"]
+        # y itself is not unique where held rows are dependent (the degenerate kind): Aᵀy is.
+        aty = float(jnp.max(jnp.abs(Q.A.T @ (yb - ya))))
+        assert aty <= 1e-9 * ysc * (1.0 + float(jnp.max(jnp.abs(Q.A)))), (p["kind"], aty)
+        if held >= 2:
+            *_, ok_small = capped(Q, lo, up, 1)
+            assert not bool(ok_small), p["kind"]
+            n_refused += 1
+    assert n_cert >= 30 and n_refused >= 15, (n_cert, n_refused)
