@@ -51,7 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hqp_jax import ipm, precision
+from hqp_jax import ipm, kkt, precision
 from hqp_jax import qp as qpsolve
 from hqp_jax.dynamics import Terms
 from hqp_jax.tasks import TaskRows
@@ -121,6 +121,9 @@ class CascadeConfig:
             a level can hold; a warm guess holding more is not certified and takes the
             interior point. Smaller values are cheaper still (the factorization is most of a
             GPU step's cascade) and fall back more often; ≥ rows keeps every row.
+        kkt: how the fast path solves its KKT system (:mod:`hqp_jax.kkt`): ``"lu"`` (pivoted
+            LU, default), ``"sweep"`` (explicit inverse by diagonally pivoted Gauss–Jordan
+            sweeps; one Pallas kernel per level on a GPU) or ``"auto"`` (sweep on a GPU).
         rank_tol: eigenvalue threshold (relative to the largest) of the row-normalized Gram
             matrix below which a direction counts as free (null space).
         freeze_tol: a bound row is frozen for lower levels when its multiplier exceeds
@@ -143,6 +146,7 @@ class CascadeConfig:
     fallback: bool = True
     native: bool = False
     held_capacity: int | None = None
+    kkt: str = "lu"
     rank_tol: float = 1e-11
     freeze_tol: float = 1e-7
     active_tol: float = 1e-6
@@ -176,6 +180,8 @@ class CascadeConfig:
                 isinstance(self.held_capacity, int) and self.held_capacity >= 1):
             raise ValueError(f"held_capacity must be None or an int >= 1, "
                              f"got {self.held_capacity!r}")
+        if self.kkt not in kkt.METHODS:
+            raise ValueError(f"kkt must be one of {kkt.METHODS}, got {self.kkt!r}")
         if not self.fallback and not self.fast_path_everywhere:
             raise ValueError("fallback=False needs warm_active_set=True and interior-point "
                              "settings for every level (it drops the interior point's fallback "
@@ -398,6 +404,7 @@ class _FastPath(NamedTuple):
     fallback: bool = True
     native: bool = False
     held_capacity: int | None = None
+    kkt: str = "lu"
 
 
 _PLAIN = _FastPath()
@@ -464,7 +471,8 @@ def _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y, z_ref):
         zc, yc, ok = native.active_set_solve(problem, lower, upper, x_ref=z_ref)
     else:
         cap = problem.q.shape[0] if batch.held_capacity is None else batch.held_capacity
-        zc, yc, ok = qpsolve.active_set_solve(problem, lower, upper, x_ref=z_ref, capacity=cap)
+        zc, yc, ok = qpsolve.active_set_solve(problem, lower, upper, x_ref=z_ref, capacity=cap,
+                                              kkt_method=batch.kkt)
 
     def fast_sol():
         zcl, prim, dual, _, _ = qpsolve._evaluate(problem, zc, yc)
@@ -672,7 +680,7 @@ def _hierarchy(config, terms, levels, bounds, state, L, Minv):
     eq_mask = jnp.asarray(lay.rows_eq)
     eq_rows = tuple(i for i, e in enumerate(lay.rows_eq) if e)
     batch = _FastPath(config.batch_axis, config.fallback_capacity, config.fallback,
-                      config.native, config.held_capacity)
+                      config.native, config.held_capacity, config.kkt)
     # hqp's dynamics rows are equality rows of level 1 only; below, they join the pins like
     # every achieved task value, so their rank in the reduced space is decided by the same
     # null-space threshold as in rhqp. Kept as equality rows there, they became numerically

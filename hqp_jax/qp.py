@@ -74,7 +74,7 @@ import jax.numpy as jnp
 from jax import lax
 from jax.scipy.linalg import cho_factor, cho_solve
 
-from hqp_jax import precision
+from hqp_jax import kkt, precision
 
 Array = jax.Array
 
@@ -637,7 +637,7 @@ def warm_state(sol: QPSolution) -> QPState:
 @precision.highest
 def active_set_solve(
     qp: QP, lower: Array, upper: Array, refine: int | None = None, delta: float = 1e-10,
-    x_ref: Array | None = None, capacity: int | None = None,
+    x_ref: Array | None = None, capacity: int | None = None, kkt_method: str = "lu",
 ) -> tuple[Array, Array, Array]:
     """Solve the QP on a *guessed* active set and certify the result.
 
@@ -667,6 +667,9 @@ def active_set_solve(
             not certified. ``None``: all m rows (no gather). At most ``n`` independent rows
             can be held, so ``capacity = n`` loses only guesses with dependent held rows; on
             a GPU the smaller factorization is most of the fast path's cost.
+        kkt_method: static; how the regularized KKT system is solved, ``"lu"`` (pivoted LU)
+            or ``"sweep"`` (explicit inverse, one Pallas kernel on a GPU) or ``"auto"``
+            (see :mod:`hqp_jax.kkt`). Forward only for ``"sweep"`` on a GPU.
 
     Returns:
         (x, y, certified): the candidate, its multipliers (OSQP sign convention) and whether
@@ -704,13 +707,10 @@ def active_set_solve(
     # (measured: 37 % of level-1 certificates failed in a float32 tracking loop, 0 % at 1e-6;
     # the refinement against the unregularized matrix removes the bias).
     reg = (delta if f64 else max(delta, 1e-6)) * scale
-    Kr = K0 + jnp.diag(jnp.concatenate([jnp.full(n, reg, dtype), -reg * act]))
     rhs = jnp.concatenate([-q, act * b])
-    lu = jax.scipy.linalg.lu_factor(Kr)
     pull = jnp.zeros(n, dtype) if x_ref is None else reg * jnp.asarray(x_ref, dtype)
-    w = jax.scipy.linalg.lu_solve(lu, rhs + jnp.concatenate([pull, jnp.zeros_like(b)]))
-    for _ in range(refine):
-        w = w + jax.scipy.linalg.lu_solve(lu, rhs - K0 @ w)
+    w = kkt.solve(K0, jnp.concatenate([jnp.full(n, reg, dtype), -reg * act]), rhs,
+                  jnp.concatenate([pull, jnp.zeros_like(b)]), refine, kkt_method)
     x, y = w[:n], act * w[n:]
     if compact:
         y = jnp.zeros(m + 1, dtype).at[idx].set(y)[:m]

@@ -12,9 +12,10 @@ and timed as the median of ``--repeats`` calls after a warm-up call:
   (``ipm`` = default interior point 50 it. + warm active set, ``ipm-compact`` = the same with
   the interior point only for the envs whose warm active set failed, ``ipm-nowarm``,
   ``ipmN-nowarm`` = N iterations, ``admm``, ``admmN``, ``osf``; a ``-capK`` suffix sets
-  ``CascadeConfig.held_capacity = K``, ``-cap99`` keeps every row), ``hqp`` variants with an
-  ``hqp:`` prefix; each controls the same states twice (a cold step, then timed: the step
-  warm-started from the cold step's state, as in a rollout);
+  ``CascadeConfig.held_capacity = K``, ``-cap99`` keeps every row, ``-sweep`` sets
+  ``kkt="sweep"``), ``hqp`` variants with an ``hqp:`` prefix; each controls the same states
+  twice (a cold step, then timed: the step warm-started from the cold step's state, as in a
+  rollout);
 * kernels at the level-QP sizes: ``eigh``, ``cholesky``, ``cho_solve``, ``lu_solve`` of
   15×15 and 45×45 (the fast path's KKT) matrices, and one level-1 QP (15 vars, 30 rows) by
   the interior point.
@@ -68,7 +69,7 @@ def config_of(variant: str) -> tuple[str, dict]:
     warm = "nowarm" not in flags
     compact = "compact" in flags
     caps = [int(f[3:]) for f in flags if f.startswith("cap") and f[3:].isdigit()]
-    if set(flags) - {"nowarm", "compact"} - {f"cap{c}" for c in caps}:
+    if set(flags) - {"nowarm", "compact", "sweep"} - {f"cap{c}" for c in caps}:
         raise SystemExit(f"unknown variant {variant!r}")
     if base.startswith("ipm"):
         it = int(base[3:]) if base[3:] else None
@@ -81,6 +82,8 @@ def config_of(variant: str) -> tuple[str, dict]:
     kw = dict(qp=solver, warm_active_set=warm, batch_axis=sim.BATCH_AXIS if compact else None)
     if caps:
         kw["held_capacity"] = caps[-1]
+    if "sweep" in flags:
+        kw["kkt"] = "sweep"
     return formulation, kw
 
 
@@ -192,10 +195,21 @@ def main(argv=None) -> int:
         lo = -jnp.ones((B, m), dtype)
         problem = qpmod.QP(P=P, q=q, A=A, l=lo, u=-lo)
         lower = jnp.zeros((B, m), bool).at[:, :3].set(True)  # 3 held rows
-        for cap in (None, 15, 8):
-            timeit(f"active_set level QP (capacity {cap or m})",
-                   jax.vmap(lambda pr, lo, c=cap: qpmod.active_set_solve(
-                       pr, lo, jnp.zeros_like(lo), capacity=c)[0]), problem, lower)
+        for cap, meth in ((None, "lu"), (15, "lu"), (8, "lu"), (15, "sweep"), (8, "sweep")):
+            timeit(f"active_set level QP (capacity {cap or m}, {meth})",
+                   jax.vmap(lambda pr, lo, c=cap, k=meth: qpmod.active_set_solve(
+                       pr, lo, jnp.zeros_like(lo), capacity=c, kkt_method=k)[0]), problem, lower)
+        # The two KKT methods on the same guesses: same certificate, x to float32 round-off.
+        both = [jax.jit(jax.vmap(lambda pr, lo, k=k: qpmod.active_set_solve(
+            pr, lo, jnp.zeros_like(lo), capacity=15, kkt_method=k)))(problem, lower)
+            for k in ("lu", "sweep")]
+        (xl, _, okl), (xs, _, oks) = both
+        scale = 1.0 + jnp.max(jnp.abs(xl), axis=1)
+        out["kkt_agreement"] = dict(
+            same_certificate=float(jnp.mean(okl == oks)), certified_lu=float(jnp.mean(okl)),
+            max_x_diff_rel=float(jnp.max(jnp.abs(xl - xs).max(axis=1) / scale)),
+            median_x_diff_rel=float(jnp.median(jnp.abs(xl - xs).max(axis=1) / scale)))
+        print(f"[profile] kkt lu vs sweep: {out['kkt_agreement']}", flush=True)
         for it in (50, 20):
             s = ipm.IPMSettings(iters=it)
             timeit(f"ipm level QP ({it} it.)",

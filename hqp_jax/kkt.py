@@ -1,0 +1,148 @@
+"""The fast path's regularized KKT solve: ``K_r w = r + p`` then ``w ← w + K_r⁻¹ (r − K₀ w)``.
+
+:func:`hqp_jax.qp.active_set_solve` holds a guessed active set at its bounds and solves the
+equality-constrained QP through the KKT matrix of size N = n + k (n variables, k held-row
+slots)::
+
+    K₀ = [[P, Awᵀ], [Aw, −(1 − a)]],      K_r = K₀ + diag(δ·1ₙ, −δ·a)
+
+with ``a`` the 0/1 slot mask and δ > 0 the regularization. K_r is *quasi-definite* (its leading
+block ``P + δI`` is positive definite, its trailing block ``−diag((1 − a) + δ a)`` negative
+definite), so it factors without pivoting in any symmetric order (Vanderbei 1995), and the
+refinement steps against the unregularized K₀ remove δ's bias.
+
+Two ways to solve it, the same answer to round-off:
+
+* ``"lu"`` — ``jax.scipy.linalg.lu_factor`` / ``lu_solve`` (partial pivoting): LAPACK on the
+  CPU, cuBLAS/cuSOLVER batched kernels on a GPU, where they were the biggest part of a batched
+  control step (a 45×45 factor-and-solve: 135 ns per env on an H100 at batch 16 384, three per
+  step, plus the refinement solves).
+* ``"sweep"`` — the explicit inverse by Gauss–Jordan sweeps in the natural order (no pivoting,
+  valid for quasi-definite K_r), then every solve is a matrix–vector product. On a GPU it runs
+  as one Pallas (Triton) kernel per batch, one env per program with its N×N block (N padded to
+  a power of two) in registers; elsewhere as plain JAX (the same arithmetic, used by the CPU
+  tests as the kernel's reference).
+
+``method="auto"`` picks ``"sweep"`` on a GPU and ``"lu"`` elsewhere. Forward only: the
+cascade differentiates its level solves through their own implicit VJP.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+METHODS = ("auto", "lu", "sweep")
+
+
+def resolve(method: str) -> str:
+    """``"auto"`` → ``"sweep"`` on a GPU backend, ``"lu"`` otherwise; others unchanged."""
+    if method not in METHODS:
+        raise ValueError(f"KKT method must be one of {METHODS}, got {method!r}")
+    if method == "auto":
+        return "sweep" if jax.default_backend() == "gpu" else "lu"
+    return method
+
+
+def solve(K0: jax.Array, reg: jax.Array, rhs: jax.Array, pull: jax.Array, refine: int,
+          method: str = "lu") -> jax.Array:
+    """Solve ``(K0 + diag(reg)) w = rhs + pull``, then refine ``refine`` times against K0.
+
+    Args:
+        K0: (N, N) the unregularized KKT matrix.
+        reg: (N,) the regularization added to its diagonal (K_r must be quasi-definite for
+            ``"sweep"``: positive on the leading block, negative on the trailing one).
+        rhs: (N,) right-hand side; ``pull``: (N,) added to it for the first solve only (the
+            regularization's centre, δ·x_ref).
+        refine: static number of refinement steps ``w ← w + K_r⁻¹ (rhs − K0 w)``.
+        method: ``"lu"`` | ``"sweep"`` | ``"auto"`` (see the module docstring).
+
+    Returns:
+        w: (N,).
+    """
+    method = resolve(method)
+    if method == "lu":
+        lu = jax.scipy.linalg.lu_factor(K0 + jnp.diag(reg))
+        w = jax.scipy.linalg.lu_solve(lu, rhs + pull)
+        for _ in range(refine):
+            w = w + jax.scipy.linalg.lu_solve(lu, rhs - K0 @ w)
+        return w
+    if jax.default_backend() == "gpu":
+        return sweep_pallas(K0, reg, rhs, pull, refine)
+    return sweep_jax(K0, reg, rhs, pull, refine)
+
+
+def _sweep_inverse(a: jax.Array, n: int) -> jax.Array:
+    """Gauss–Jordan sweeps over the first ``n`` pivots of ``a`` (N, N), in place: for a matrix
+    whose trailing N − n block is the identity and decoupled, the result is ``a⁻¹``. Written
+    with masks only (no dynamic indexing), so the same code lowers to a Triton kernel."""
+    N = a.shape[0]
+    rows = jax.lax.broadcasted_iota(jnp.int32, (N, N), 0)
+    cols = jax.lax.broadcasted_iota(jnp.int32, (N, N), 1)
+    idx = jax.lax.broadcasted_iota(jnp.int32, (N,), 0)
+    done = idx >= n  # the padding is never swept
+    for _ in range(n):
+        # Diagonal pivoting: the largest |diagonal| not yet swept (any symmetric order works
+        # for a quasi-definite matrix; this one keeps the growth down).
+        diag = jnp.sum(jnp.where(rows == cols, a, 0.0), axis=1)
+        cand = jnp.where(done, -1.0, jnp.abs(diag))
+        k = jnp.min(jnp.where(cand == jnp.max(cand), idx, N))
+        done = done | (idx == k)
+        row = jnp.sum(jnp.where(rows == k, a, 0.0), axis=0)  # a[k, :]
+        col = jnp.sum(jnp.where(cols == k, a, 0.0), axis=1)  # a[:, k]
+        inv = 1.0 / jnp.sum(jnp.where(idx == k, row, 0.0))
+        a = a - (col * inv)[:, None] * row[None, :]
+        a = jnp.where(rows == k, (row * inv)[None, :], a)
+        a = jnp.where(cols == k, -(col * inv)[:, None], a)
+        a = jnp.where((rows == k) & (cols == k), inv, a)
+    return a
+
+
+def _sweep_solve(K0, reg, rhs, pull, refine, n):
+    N = K0.shape[0]
+    eye = jax.lax.broadcasted_iota(jnp.int32, (N, N), 0) == jax.lax.broadcasted_iota(
+        jnp.int32, (N, N), 1)
+    Kinv = _sweep_inverse(K0 + jnp.where(eye, reg[None, :], 0.0), n)
+    w = jnp.sum(Kinv * (rhs + pull)[None, :], axis=1)
+    for _ in range(refine):
+        res = rhs - jnp.sum(K0 * w[None, :], axis=1)
+        w = w + jnp.sum(Kinv * res[None, :], axis=1)
+    return w
+
+
+def sweep_jax(K0, reg, rhs, pull, refine: int) -> jax.Array:
+    """``"sweep"`` in plain JAX (no padding; the reference of :func:`sweep_pallas`)."""
+    return _sweep_solve(K0, reg, rhs, pull, refine, K0.shape[0])
+
+
+def _pad(K0, reg, rhs, pull):
+    n = K0.shape[0]
+    N = max(16, 1 << (n - 1).bit_length())  # Triton blocks: powers of two
+    if N == n:
+        return n, K0, reg, rhs, pull
+    K = jnp.eye(N, dtype=K0.dtype).at[:n, :n].set(K0)
+    pad = lambda v: jnp.zeros(N, v.dtype).at[:n].set(v)  # noqa: E731
+    return n, K, pad(reg), pad(rhs), pad(pull)
+
+
+def sweep_pallas(K0, reg, rhs, pull, refine: int, interpret: bool = False) -> jax.Array:
+    """``"sweep"`` as one Pallas kernel (one program per env under ``vmap``)."""
+    from jax.experimental import pallas as pl
+
+    n, K, d, r, p = _pad(K0, reg, rhs, pull)
+    N = K.shape[0]
+
+    def kernel(k_ref, d_ref, r_ref, p_ref, w_ref):
+        w_ref[...] = _sweep_solve(k_ref[...], d_ref[...], r_ref[...], p_ref[...], refine, n)
+
+    params = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as plt
+
+        params = dict(compiler_params=plt.CompilerParams(num_warps=_NUM_WARPS))
+    call = pl.pallas_call(kernel, out_shape=jax.ShapeDtypeStruct((N,), K.dtype),
+                          interpret=interpret, **params)
+    return call(K, d, r, p)[:n]
+
+
+_NUM_WARPS = 1  # one warp per env: the 32×32 block is 32 registers per thread
