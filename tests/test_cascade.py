@@ -138,7 +138,7 @@ def test_rhqp_equals_hqp_on_200_states_with_active_bounds(states):
 
 
 @pytest.mark.timeout(600)
-@pytest.mark.parametrize("formulation", ["rhqp", "hqp"])
+@pytest.mark.parametrize("formulation", ["rhqp", "hqp", "rhqp:sweep"])
 def test_warm_active_set_certifies_a_repeated_hard_state(states, formulation):
     """Solving the same hard state again from its own solution must take the fast path: the
     previous active set is right. Level 1 of these states is often infeasible with a
@@ -146,11 +146,13 @@ def test_warm_active_set_certifies_a_repeated_hard_state(states, formulation):
     minimum-norm point of the optimal set, which crossed a bound in 47 % (rhqp) / 71 % (hqp)
     of 100 states with no strongly active bound, so the interior point ran. Centred on the
     previous solution (``qp.active_set_solve(x_ref=...)``): 93 % / 98 % measured; ≥ 85 %
-    asserted, the same torque as the cold solve to 1e-6."""
+    asserted, the same torque as the cold solve to 1e-6. ``rhqp:sweep``: the fast path's KKT
+    solved by the GPU method (``kkt="sweep"``, hqp_jax.kkt) in plain JAX: the same bounds."""
     n = 100
     sub = jax.tree.map(lambda a: a[:n], states)
     params = random_params(BASE, sub, seed=1)
-    ctrl = config(formulation)
+    formulation, _, method = formulation.partition(":")
+    ctrl = config(formulation, kkt=method or "lu")
     f = jax.jit(ctrl.control)
     fast, rel = [], []
     for i in range(n):

@@ -1,0 +1,70 @@
+"""The fast path's KKT solve (hqp_jax.kkt): the sweep method (plain JAX and its Pallas kernel
+in interpret mode) against pivoted LU on random quasi-definite systems shaped like the
+cascade's (float64 and float32; tolerances per test)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hqp_jax import kkt
+
+
+def _systems(count, n=15, k=15, seed=0, delta=1e-10):
+    """KKT matrices of level QPs: P = XᵀX of rank 12 (singular, as a level's GᵀG), k slots of
+    which a random number are held rows, the rest decoupled (−1 on the diagonal); K₀ itself is
+    singular where fewer than 3 rows are held, the right-hand side in its range."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(count):
+        X = rng.normal(size=(12, n))
+        A = rng.normal(size=(k, n)) * rng.uniform(0.1, 10.0, size=(k, 1))
+        act = (rng.uniform(size=k) < rng.uniform(0.0, 0.6)).astype(float)
+        Aw = act[:, None] * A
+        K0 = np.block([[X.T @ X, Aw.T], [Aw, -np.diag(1.0 - act)]])
+        # δ relative to the matrix scale, as qp.active_set_solve sets it.
+        d = delta * max(1.0, np.max(np.sum(np.abs(K0[:n, :n]), 1)), np.max(np.abs(A)))
+        reg = np.concatenate([np.full(n, d), -d * act])
+        rhs = K0 @ rng.normal(size=n + k)  # consistent, as a level's [−Gᵀc; b] is
+        pull = np.concatenate([delta * rng.normal(size=n), np.zeros(k)])
+        out.append((K0, reg, rhs, pull))
+    return [np.stack(z) for z in zip(*out, strict=True)]
+
+
+def _residual(K0, w, rhs):
+    return np.max(np.abs(np.einsum("bij,bj->bi", K0, w) - rhs), axis=1) / (
+        1.0 + np.max(np.abs(rhs), axis=1))
+
+
+@pytest.mark.timeout(300)
+def test_sweep_matches_lu_float64():
+    """float64, δ = 1e-10 (relative), one refinement step: the KKT residual ‖K₀w − r‖∞ of the
+    sweep (plain JAX, and the Pallas kernel in interpret mode) ≤ 1e-12 relative on 32 systems
+    of 30×30 and 23×23 (the kernel pads those to 32), as LU's. (w itself is not unique where
+    K₀ is singular, so it is compared through the residual.)"""
+    for n, k in ((15, 15), (15, 8)):
+        K0, reg, rhs, pull = _systems(32, n, k, seed=n + k)
+        lu = jax.vmap(lambda *a: kkt.solve(*a, 1, "lu"))(K0, reg, rhs, pull)
+        sw = jax.vmap(lambda *a: kkt.sweep_jax(*a, 1))(K0, reg, rhs, pull)
+        pa = jax.vmap(lambda *a: kkt.sweep_pallas(*a, 1, interpret=True))(K0, reg, rhs, pull)
+        for w in (lu, sw, pa):
+            assert _residual(K0, np.asarray(w), rhs).max() <= 1e-12
+
+
+@pytest.mark.timeout(300)
+def test_sweep_float32():
+    """float32, δ = 1e-6 (relative), three refinement steps (the GPU setting): the sweep's
+    residual ≤ 1e-5 relative on every one of 32 systems and its median within 3× of LU's."""
+    K0, reg, rhs, pull = (jnp.asarray(a, jnp.float32) for a in _systems(32, seed=3, delta=1e-6))
+    lu = jax.vmap(lambda *a: kkt.solve(*a, 3, "lu"))(K0, reg, rhs, pull)
+    sw = jax.vmap(lambda *a: kkt.sweep_jax(*a, 3))(K0, reg, rhs, pull)
+    r_lu, r_sw = (_residual(np.asarray(K0, float), np.asarray(w, float), np.asarray(rhs, float))
+                  for w in (lu, sw))
+    assert r_sw.max() <= 1e-5 and np.median(r_sw) <= 3 * np.median(r_lu), (r_sw, r_lu)
+
+
+def test_resolve():
+    assert kkt.resolve("lu") == "lu" and kkt.resolve("sweep") == "sweep"
+    assert kkt.resolve("auto") == ("sweep" if jax.default_backend() == "gpu" else "lu")
+    with pytest.raises(ValueError, match="KKT method"):
+        kkt.resolve("cholesky")
