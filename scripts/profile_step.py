@@ -136,6 +136,11 @@ def main(argv=None) -> int:
               f"(compile {t_compile:.1f} s)", flush=True)
         return compiled(*args)
 
+    def failed(name, e):
+        msg = f"{type(e).__name__}: {str(e)[:2000]}"
+        out["components"][name] = dict(error=msg)
+        print(f"{name:>26}: FAILED {msg[:400]}", flush=True)
+
     d0 = mjx.make_data(mx)
 
     def physics(q, v):
@@ -169,8 +174,12 @@ def main(argv=None) -> int:
             t, p, s = args
             return t, p, compiled(t, p, s)[2]
 
-        _, fast, _ = timeit(f"cascade[{variant}]", jax.vmap(step, axis_name=sim.BATCH_AXIS),
-                            terms, params, state, prepare=cold_step)
+        try:
+            _, fast, _ = timeit(f"cascade[{variant}]", jax.vmap(step, axis_name=sim.BATCH_AXIS),
+                                terms, params, state, prepare=cold_step)
+        except Exception as e:  # noqa: BLE001 - one failing variant must not lose the rest
+            failed(f"cascade[{variant}]", e)
+            continue
         if fast.size:
             out["components"][f"cascade[{variant}]"]["fast_fraction"] = float(jnp.mean(fast))
 
@@ -196,20 +205,26 @@ def main(argv=None) -> int:
         problem = qpmod.QP(P=P, q=q, A=A, l=lo, u=-lo)
         lower = jnp.zeros((B, m), bool).at[:, :3].set(True)  # 3 held rows
         for cap, meth in ((None, "lu"), (15, "lu"), (8, "lu"), (15, "sweep"), (8, "sweep")):
-            timeit(f"active_set level QP (capacity {cap or m}, {meth})",
-                   jax.vmap(lambda pr, lo, c=cap, k=meth: qpmod.active_set_solve(
-                       pr, lo, jnp.zeros_like(lo), capacity=c, kkt_method=k)[0]), problem, lower)
+            name = f"active_set level QP (capacity {cap or m}, {meth})"
+            try:
+                timeit(name, jax.vmap(lambda pr, lo, c=cap, k=meth: qpmod.active_set_solve(
+                    pr, lo, jnp.zeros_like(lo), capacity=c, kkt_method=k)[0]), problem, lower)
+            except Exception as e:  # noqa: BLE001
+                failed(name, e)
         # The two KKT methods on the same guesses: same certificate, x to float32 round-off.
-        both = [jax.jit(jax.vmap(lambda pr, lo, k=k: qpmod.active_set_solve(
-            pr, lo, jnp.zeros_like(lo), capacity=15, kkt_method=k)))(problem, lower)
-            for k in ("lu", "sweep")]
-        (xl, _, okl), (xs, _, oks) = both
-        scale = 1.0 + jnp.max(jnp.abs(xl), axis=1)
-        out["kkt_agreement"] = dict(
-            same_certificate=float(jnp.mean(okl == oks)), certified_lu=float(jnp.mean(okl)),
-            max_x_diff_rel=float(jnp.max(jnp.abs(xl - xs).max(axis=1) / scale)),
-            median_x_diff_rel=float(jnp.median(jnp.abs(xl - xs).max(axis=1) / scale)))
-        print(f"[profile] kkt lu vs sweep: {out['kkt_agreement']}", flush=True)
+        try:
+            both = [jax.jit(jax.vmap(lambda pr, lo, k=k: qpmod.active_set_solve(
+                pr, lo, jnp.zeros_like(lo), capacity=15, kkt_method=k)))(problem, lower)
+                for k in ("lu", "sweep")]
+            (xl, _, okl), (xs, _, oks) = both
+            scale = 1.0 + jnp.max(jnp.abs(xl), axis=1)
+            out["kkt_agreement"] = dict(
+                same_certificate=float(jnp.mean(okl == oks)), certified_lu=float(jnp.mean(okl)),
+                max_x_diff_rel=float(jnp.max(jnp.abs(xl - xs).max(axis=1) / scale)),
+                median_x_diff_rel=float(jnp.median(jnp.abs(xl - xs).max(axis=1) / scale)))
+            print(f"[profile] kkt lu vs sweep: {out['kkt_agreement']}", flush=True)
+        except Exception as e:  # noqa: BLE001
+            failed("kkt_agreement", e)
         for it in (50, 20):
             s = ipm.IPMSettings(iters=it)
             timeit(f"ipm level QP ({it} it.)",
