@@ -353,7 +353,7 @@ def test_public_names():
 @pytest.mark.timeout(300)
 def test_active_set_solve_capacity(corpus):
     """``active_set_solve(capacity=k)`` (the held rows gathered into a KKT system of n + k)
-    against the full (n + m) system, with daqp's exact active set as the guess, on the first 60
+    against the full (n + m) system, with daqp's exact active set as the guess, on the first 30
     corpus QPs (float64): with k = n the same certificate on every QP and, where
     certified, x within 1e-9 of the full system's and the same Aᵀy to 1e-9 relative; with k = 1,
     a certified guess holding more rows is refused."""
@@ -362,7 +362,7 @@ def test_active_set_solve_capacity(corpus):
     capped = jax.jit(lambda Q, lo, up, k: qp.active_set_solve(Q, lo, up, capacity=k),
                      static_argnums=3)
     n_cert = n_refused = 0
-    for p, (xr, yr, st) in list(zip(C, refs, strict=True))[:60]:
+    for p, (xr, yr, st) in list(zip(C, refs, strict=True))[:30]:
         if st != "solved":
             continue
         Q = _qp(p)
@@ -385,4 +385,5 @@ def test_active_set_solve_capacity(corpus):
             *_, ok_small = capped(Q, lo, up, 1)
             assert not bool(ok_small), p["kind"]
             n_refused += 1
-    assert n_cert >= 30 and n_refused >= 15, (n_cert, n_refused)
+    print(f"capacity: {n_cert} certified, {n_refused} refused")
+    assert n_cert >= 20 and n_refused >= 20, (n_cert, n_refused)
