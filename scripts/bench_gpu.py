@@ -53,6 +53,8 @@ def parse_args(argv=None):
                         "(default: the decision dimension)")
     p.add_argument("--kkt", default="lu", choices=("lu", "sweep", "auto"),
                    help="CascadeConfig.kkt: the fast path's KKT solve (hqp_jax.kkt)")
+    p.add_argument("--native", action="store_true",
+                   help="CascadeConfig(native=True): the C++ active-set kernel (CPU only)")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per measurement (best)")
     p.add_argument("--chunk", type=int, default=None,
                    help="envs per lax.map chunk per device (default: whole batch on GPU, 64 CPU)")
@@ -101,7 +103,8 @@ def main(argv=None) -> int:
     ctrl = controller.paper_controller(robot, a.formulation, qp=solver,
                                        warm_active_set=not a.no_warm_active_set,
                                        batch_axis=None if a.no_compact else sim.BATCH_AXIS,
-                                       held_capacity=a.held_capacity, kkt=a.kkt)
+                                       held_capacity=a.held_capacity, kkt=a.kkt,
+                                       native=a.native)
     ref = sim.home_tracking(ctrl, mx)
     act = np.asarray(robot.act_dof)
     gear = np.asarray(robot.gear)
@@ -124,7 +127,7 @@ def main(argv=None) -> int:
         jax=jax.__version__, host=platform.node(), formulation=a.formulation, steps=steps,
         solver=repr(solver), warm_active_set=not a.no_warm_active_set,
         compacted_fallback=not a.no_compact, held_capacity=a.held_capacity,
-        kkt=a.kkt,
+        kkt=a.kkt, native=a.native,
         dtype="float64" if a.x64 else "float32", repeats=a.repeats, results=[],
     )
     print(f"[bench_gpu] {nd} x {info['device']} ({info['platform']}), jax {jax.__version__}, "
