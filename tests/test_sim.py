@@ -23,7 +23,7 @@ from hqp_jax import robot as robot_mod
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 STEPS = 50
-TRACES = ("qpos", "tau", "ee_pos", "ee_pos_des", "ee_err", "status")
+TRACES = ("qpos", "tau", "ee_pos", "ee_pos_des", "ee_err", "status", "fast")
 
 
 @pytest.fixture(scope="module")
@@ -87,6 +87,9 @@ def test_vmapped_rollout_shapes_and_metrics(setup, clean):
     assert not np.any(m.nonfinite)
     assert np.all(m.n_nonfinite_input == 0)
     assert np.all(m.n_not_solved == np.sum((tr["status"] & 2) != 0, axis=1))
+    # n_full_solve counts the steps where some QP's warm active set was not certified
+    assert tr["fast"].shape == (b, STEPS, len(setup[2].levels) + 1)
+    assert np.all(m.n_full_solve == np.sum(~np.all(tr["fast"], axis=-1), axis=1))
     assert np.all(m.max_prim_res < 1e-6)
     # the torque respects the limits
     assert np.all(np.abs(tr["tau"]) <= lim + 1e-9)
