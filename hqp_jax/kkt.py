@@ -25,6 +25,11 @@ Two ways to solve it, the same answer to round-off:
 
 ``method="auto"`` picks ``"sweep"`` on a GPU and ``"lu"`` elsewhere. Forward only: the
 cascade differentiates its level solves through their own implicit VJP.
+
+Status: the kernel is tested in Pallas's interpret mode on the CPU (``tests/test_kkt.py``:
+the same residuals as LU in float64 and float32) but has **not yet run on a GPU** — no device
+machine could be started in the session that wrote it — so neither its Triton lowering nor
+its speed is measured; ``"lu"`` stays the default.
 """
 
 from __future__ import annotations
