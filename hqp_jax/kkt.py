@@ -8,8 +8,8 @@ slots)::
 
 with ``a`` the 0/1 slot mask and δ > 0 the regularization. K_r is *quasi-definite* (its leading
 block ``P + δI`` is positive definite, its trailing block ``−diag((1 − a) + δ a)`` negative
-definite), so it factors without pivoting in any symmetric order (Vanderbei 1995), and the
-refinement steps against the unregularized K₀ remove δ's bias.
+definite), so it factors without row exchanges in any symmetric order (Vanderbei 1995), and
+the refinement steps against the unregularized K₀ remove δ's bias.
 
 Two ways to solve it, the same answer to round-off:
 
@@ -17,8 +17,9 @@ Two ways to solve it, the same answer to round-off:
   CPU, cuBLAS/cuSOLVER batched kernels on a GPU, where they were the biggest part of a batched
   control step (a 45×45 factor-and-solve: 135 ns per env on an H100 at batch 16 384, three per
   step, plus the refinement solves).
-* ``"sweep"`` — the explicit inverse by Gauss–Jordan sweeps in the natural order (no pivoting,
-  valid for quasi-definite K_r), then every solve is a matrix–vector product. On a GPU it runs
+* ``"sweep"`` — the explicit inverse by Gauss–Jordan sweeps with diagonal pivoting (each sweep
+  on the largest remaining |diagonal|: a symmetric order, valid for quasi-definite K_r), then
+  every solve is a matrix–vector product. On a GPU it runs
   as one Pallas (Triton) kernel per batch, one env per program with its N×N block (N padded to
   a power of two) in registers; elsewhere as plain JAX (the same arithmetic, used by the CPU
   tests as the kernel's reference).
@@ -78,8 +79,9 @@ def solve(K0: jax.Array, reg: jax.Array, rhs: jax.Array, pull: jax.Array, refine
 
 
 def _sweep_inverse(a: jax.Array, n: int) -> jax.Array:
-    """Gauss–Jordan sweeps over the first ``n`` pivots of ``a`` (N, N), in place: for a matrix
-    whose trailing N − n block is the identity and decoupled, the result is ``a⁻¹``. Written
+    """``n`` Gauss–Jordan sweeps of ``a`` (N, N), each on the largest remaining |diagonal| of
+    the first ``n`` indices: for a matrix whose trailing N − n block is the identity and
+    decoupled (the padding), the result is ``a⁻¹``. Written
     with masks only (no dynamic indexing), so the same code lowers to a Triton kernel."""
     N = a.shape[0]
     rows = jax.lax.broadcasted_iota(jnp.int32, (N, N), 0)
