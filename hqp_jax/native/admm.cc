@@ -27,9 +27,11 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-using hqp_native::dot;
+using hqp_native::dot4;
 using hqp_native::inf_norm;
 using hqp_native::kInfBound;
+using hqp_native::vmax;
+using hqp_native::vmin;
 
 constexpr int kSolved = 0, kMaxIter = 1, kPrimalInf = 2, kDualInf = 3, kNonFinite = 4;
 
@@ -49,7 +51,7 @@ T clip_scale(T s) {  // OSQP: norms below 1e-4 mean an empty row / column
 template <typename T>
 void cholesky(T* K, int k) {
   for (int j = 0; j < k; ++j) {
-    T d = K[j * k + j] - dot(&K[j * k], &K[j * k], j);
+    T d = K[j * k + j] - dot4(&K[j * k], &K[j * k], j);
     if (!(d > 0)) {
       std::fill(K, K + k * k, std::numeric_limits<T>::quiet_NaN());
       return;
@@ -58,7 +60,7 @@ void cholesky(T* K, int k) {
     K[j * k + j] = d;
     const T inv = T(1) / d;
     for (int i = j + 1; i < k; ++i) {
-      K[i * k + j] = (K[i * k + j] - dot(&K[i * k], &K[j * k], j)) * inv;
+      K[i * k + j] = (K[i * k + j] - dot4(&K[i * k], &K[j * k], j)) * inv;
     }
   }
 }
@@ -67,7 +69,7 @@ void cholesky(T* K, int k) {
 // products), back substitution with L' by rows of L too (axpy updates), both contiguous.
 template <typename T>
 void cho_solve(const T* L, T* v, int k) {
-  for (int i = 0; i < k; ++i) v[i] = (v[i] - dot(L + i * k, v, i)) / L[i * k + i];
+  for (int i = 0; i < k; ++i) v[i] = (v[i] - dot4(L + i * k, v, i)) / L[i * k + i];
   for (int i = k - 1; i >= 0; --i) {
     const T xi = v[i] / L[i * k + i];
     v[i] = xi;
@@ -109,9 +111,29 @@ void cho_inverse(const T* L, T* X, int k) {
   }
 }
 
+// out = M v for the (rows, cols) row-major M; four rows at a time share each load of v (four
+// independent accumulator chains), each out[i] summed in dot4()'s lane order.
 template <typename T>
-void matvec(const T* M, const T* v, T* out, int rows, int cols) {  // out = M v
-  for (int i = 0; i < rows; ++i) out[i] = dot(M + i * cols, v, cols);
+void matvec(const T* __restrict M, const T* __restrict v, T* __restrict out, int rows,
+            int cols) {
+  using L = hqp_native::Lanes<T>;
+  const int c4 = cols & ~3;
+  int i = 0;
+  for (; i + 4 <= rows; i += 4) {
+    const T* r0 = M + i * cols;
+    typename L::V s[4] = {};
+    for (int j = 0; j < c4; j += 4) {
+      const typename L::V x = L::load(v + j);
+      for (int b = 0; b < 4; ++b) s[b] += L::load(r0 + b * cols + j) * x;
+    }
+    for (int b = 0; b < 4; ++b) {
+      T t = (s[b][0] + s[b][2]) + (s[b][1] + s[b][3]);
+      const T* r = r0 + b * cols;
+      for (int j = c4; j < cols; ++j) t += r[j] * v[j];
+      out[i + b] = t;
+    }
+  }
+  for (; i < rows; ++i) out[i] = dot4(M + i * cols, v, cols);
 }
 
 // out (cols, rows) = M' for the (rows, cols) row-major M: products with M' become dot
@@ -129,7 +151,7 @@ void colmax(const T* __restrict M, int rows, int cols, T* __restrict out) {
   for (int i = 0; i < rows; ++i) {
     const T* r = M + i * cols;
 #pragma omp simd
-    for (int j = 0; j < cols; ++j) out[j] = std::max(out[j], std::abs(r[j]));
+    for (int j = 0; j < cols; ++j) out[j] = vmax(out[j], std::abs(r[j]));
   }
 }
 
@@ -151,7 +173,7 @@ void add_gram(const T* A, const T* w, T* K, int m, int n) {
 
 template <typename T>
 T clip(T v, T lo, T hi) {
-  return std::min(std::max(v, lo), hi);
+  return vmin(vmax(v, lo), hi);
 }
 
 template <typename T>
@@ -330,12 +352,9 @@ class Solver {
       for (int i = 0; i < n; ++i) {
         T* r = &Ps_[i * n];
         const T di = dD[i];
-        T mx = 0;
-#pragma omp simd reduction(max : mx)
-        for (int j = 0; j < n; ++j) {
-          r[j] *= di * dD[j];
-          mx = std::max(mx, std::abs(r[j]));
-        }
+#pragma omp simd
+        for (int j = 0; j < n; ++j) r[j] *= di * dD[j];
+        const T mx = inf_norm(r, n);
         pmax[i] = mx;
         mean += mx;
       }
@@ -343,15 +362,12 @@ class Solver {
       for (int i = 0; i < m; ++i) {
         T* r = &As_[i * n];
         const T ei = dE[i];
-        T mx = 0;
-#pragma omp simd reduction(max : mx)
+#pragma omp simd
         for (int j = 0; j < n; ++j) {
           r[j] *= ei * dD[j];
-          const T a = std::abs(r[j]);
-          mx = std::max(mx, a);
-          acol[j] = std::max(acol[j], a);
+          acol[j] = vmax(acol[j], std::abs(r[j]));
         }
-        arow[i] = mx;
+        arow[i] = inf_norm(r, n);
       }
       for (int j = 0; j < n; ++j) qs_[j] *= dD[j], D_[j] *= dD[j];
       for (int i = 0; i < m; ++i) E_[i] *= dE[i];

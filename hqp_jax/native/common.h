@@ -6,6 +6,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <initializer_list>
 #include <utility>
 
@@ -16,20 +17,70 @@ namespace hqp_native {
 // Bounds with magnitude at or above this are infinite (hqp_jax.qp.INF_BOUND).
 constexpr double kInfBound = 1e20;
 
+// std::max / std::min by value, with their exact semantics ((a < b) ? b : a, (b < a) ? b : a):
+// in vector loops the reference-returning std:: forms made gcc spill to the stack and gather.
 template <typename T>
-T inf_norm(const T* v, int k) {
-  T r = 0;
-#pragma omp simd reduction(max : r)
-  for (int i = 0; i < k; ++i) r = std::max(r, std::abs(v[i]));
+inline T vmax(T a, T b) {
+  return a < b ? b : a;
+}
+template <typename T>
+inline T vmin(T a, T b) {
+  return b < a ? b : a;
+}
+
+// Four lanes (GCC/Clang vector extensions: one 256-bit register for double): an `omp simd`
+// reduction kept its vector accumulator on the stack and merged the remainder through memory
+// (store-forwarding stalls on these 15-45 element rows), and plain scalar code with four
+// accumulators is not packed by the compiler. Lane l takes the elements i = l mod 4 of the
+// whole multiples of four; then (l0, l2), (l1, l3), then the remainder in order: one fixed
+// order, the same bits on every call. (max is exact in any order.)
+template <typename T>
+struct Lanes {
+  typedef T V __attribute__((vector_size(4 * sizeof(T))));
+  static V load(const T* p) {
+    V v;
+    std::memcpy(&v, p, sizeof(V));
+    return v;
+  }
+};
+
+template <typename T>
+inline T inf_norm(const T* v, int k) {
+  using L = Lanes<T>;
+  typename L::V s = {};
+  int i = 0;
+  for (; i + 4 <= k; i += 4) {
+    typename L::V a = L::load(v + i);
+    a = a < 0 ? -a : a;
+    s = s < a ? a : s;
+  }
+  T r = vmax(vmax(s[0], s[2]), vmax(s[1], s[3]));
+  for (; i < k; ++i) r = vmax(r, std::abs(v[i]));
   return r;
 }
 
+// sum_i a[i] b[i] as an `omp simd` reduction (the active-set kernel: its answers are held to
+// 1e-10 of the XLA kernel's, and the faster form below changed them by a few 1e-10 on
+// ill-conditioned KKT systems without a measurable gain in the 1 kHz loop).
 template <typename T>
 T dot(const T* a, const T* b, int k) {
   T s = 0;
 #pragma omp simd reduction(+ : s)
   for (int i = 0; i < k; ++i) s += a[i] * b[i];
   return s;
+}
+
+// sum_i a[i] b[i], summed in the lane order above (the ADMM kernel: -7 µs of its ~41 µs per
+// 15 x 30 level QP on the dev CPU).
+template <typename T>
+inline T dot4(const T* a, const T* b, int k) {
+  using L = Lanes<T>;
+  typename L::V s = {};
+  int i = 0;
+  for (; i + 4 <= k; i += 4) s += L::load(a + i) * L::load(b + i);
+  T r = (s[0] + s[2]) + (s[1] + s[3]);
+  for (; i < k; ++i) r += a[i] * b[i];
+  return r;
 }
 
 // Sizes of one QP (n from q's last dim, m from l's) and the number of problems of a batched
