@@ -171,6 +171,33 @@ void add_gram(const T* A, const T* w, T* K, int m, int n) {
   }
 }
 
+// One Ruiz row: r[j] *= c * d[j] for j < n; returns max_j |r[j]| and, with col, updates
+// col[j] = max(col[j], |r[j]|): one pass over the row, whole vectors then the remainder.
+template <typename T>
+T scale_row(T* __restrict r, T c, const T* __restrict d, int n, T* __restrict col) {
+  using L = hqp_native::Lanes<T>;
+  typename L::V mx = {};
+  int j = 0;
+  for (; j + 4 <= n; j += 4) {
+    typename L::V v = L::load(r + j) * (c * L::load(d + j));
+    L::store(r + j, v);
+    v = v < 0 ? -v : v;
+    mx = mx < v ? v : mx;
+    if (col) {
+      const typename L::V cv = L::load(col + j);
+      L::store(col + j, cv < v ? v : cv);
+    }
+  }
+  T out = vmax(vmax(mx[0], mx[2]), vmax(mx[1], mx[3]));
+  for (; j < n; ++j) {
+    r[j] *= c * d[j];
+    const T a = std::abs(r[j]);
+    out = vmax(out, a);
+    if (col) col[j] = vmax(col[j], a);
+  }
+  return out;
+}
+
 template <typename T>
 T clip(T v, T lo, T hi) {
   return vmin(vmax(v, lo), hi);
@@ -350,24 +377,13 @@ class Solver {
       for (int i = 0; i < m; ++i) dE[i] = T(1) / std::sqrt(clip_scale(arow[i]));
       T mean = 0;
       for (int i = 0; i < n; ++i) {
-        T* r = &Ps_[i * n];
-        const T di = dD[i];
-#pragma omp simd
-        for (int j = 0; j < n; ++j) r[j] *= di * dD[j];
-        const T mx = inf_norm(r, n);
+        const T mx = scale_row(&Ps_[i * n], dD[i], dD, n, static_cast<T*>(nullptr));
         pmax[i] = mx;
         mean += mx;
       }
       std::fill(acol, acol + n, T(0));
       for (int i = 0; i < m; ++i) {
-        T* r = &As_[i * n];
-        const T ei = dE[i];
-#pragma omp simd
-        for (int j = 0; j < n; ++j) {
-          r[j] *= ei * dD[j];
-          acol[j] = vmax(acol[j], std::abs(r[j]));
-        }
-        arow[i] = inf_norm(r, n);
+        arow[i] = scale_row(&As_[i * n], dE[i], dD, n, acol);
       }
       for (int j = 0; j < n; ++j) qs_[j] *= dD[j], D_[j] *= dD[j];
       for (int i = 0; i < m; ++i) E_[i] *= dE[i];

@@ -42,6 +42,7 @@ struct Lanes {
     std::memcpy(&v, p, sizeof(V));
     return v;
   }
+  static void store(T* p, const V& v) { std::memcpy(p, &v, sizeof(V)); }
 };
 
 template <typename T>
