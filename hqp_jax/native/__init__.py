@@ -7,10 +7,12 @@ settings, iterations, polish, residuals, infeasibility certificates and status c
 :mod:`hqp_jax.qp`'s module docstring for the math) as one C++ kernel, ``admm.cc`` beside this file:
 one launch per call, batches looped inside it.
 
-* Same answers: the arithmetic is the same sequence of operations except that the x-update uses
-  two triangular solves with the Cholesky factor of ``K`` where :func:`hqp_jax.qp.setup` folds
-  ``K⁻¹`` into one iteration matrix; the two agree to round-off amplified by the iteration
-  (``tests/test_native.py`` compares them on the cascade's own level QPs and on the corpus).
+* Same answers: the arithmetic is the same sequence of operations except that an iteration
+  applies ``K⁻¹`` and ``A~`` as three mat-vecs where :func:`hqp_jax.qp.setup` folds them into one
+  ``(n + m)``-square iteration matrix (on the CPU the folded form cost the same per iteration
+  and 6 µs more to set up), and that dot products are summed in a fixed four-lane order; the
+  two agree to round-off amplified by the iteration (``tests/test_native.py`` compares them on
+  the cascade's own level QPs and on the corpus).
 * ``jit``, ``vmap`` (``vmap_method="broadcast_all"``: a batch is one call that loops over its
   problems) and ``grad``. Gradients are always the implicit mode of :mod:`hqp_jax.qp` (the
   ``custom_vjp`` through the KKT system of the identified active set), whatever
