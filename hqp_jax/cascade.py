@@ -122,8 +122,9 @@ class CascadeConfig:
             interior point. Smaller values are cheaper still (the factorization is most of a
             GPU step's cascade) and fall back more often; ≥ rows keeps every row.
         kkt: how the fast path solves its KKT system (:mod:`hqp_jax.kkt`): ``"lu"`` (pivoted
-            LU, default), ``"sweep"`` (explicit inverse by diagonally pivoted Gauss–Jordan
-            sweeps; one Pallas kernel per level on a GPU) or ``"auto"`` (sweep on a GPU).
+            LU), ``"sweep"`` (explicit inverse by diagonally pivoted Gauss–Jordan sweeps; one
+            Pallas kernel per level on a GPU) or ``"auto"`` (default: sweep on a GPU, LU
+            elsewhere; on an H100 at 16 384 envs the cascade's 503 → 383 ns per env per step).
         rank_tol: eigenvalue threshold (relative to the largest) of the row-normalized Gram
             matrix below which a direction counts as free (null space).
         freeze_tol: a bound row is frozen for lower levels when its multiplier exceeds
@@ -146,7 +147,7 @@ class CascadeConfig:
     fallback: bool = True
     native: bool = False
     held_capacity: int | None = None
-    kkt: str = "lu"
+    kkt: str = "auto"
     rank_tol: float = 1e-11
     freeze_tol: float = 1e-7
     active_tol: float = 1e-6

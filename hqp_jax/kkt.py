@@ -27,10 +27,16 @@ Two ways to solve it, the same answer to round-off:
 ``method="auto"`` picks ``"sweep"`` on a GPU and ``"lu"`` elsewhere. Forward only: the
 cascade differentiates its level solves through their own implicit VJP.
 
-Status: the kernel is tested in Pallas's interpret mode on the CPU (``tests/test_kkt.py``:
-the same residuals as LU in float64 and float32) but has **not yet run on a GPU** — no device
-machine could be started in the session that wrote it — so neither its Triton lowering nor
-its speed is measured; ``"lu"`` stays the default.
+Measured (one NVIDIA H100, float32, batch 16 384, ``python scripts/profile_step.py --batch
+16384 --repeats 3 --variants ipm-compact-cap99,ipm-compact,ipm-compact-sweep,
+ipm-compact-cap8-sweep``, 2026-12-14): the kernel lowers through Triton; one active-set level
+step at capacity 15 costs 66 ns per env with the sweep vs 103 ns with LU, and the whole
+cascade 383 vs 503 ns per env per step; every variant certified the fast path on all 16 384
+profiled states, and a 100-step rollout with the sweep refused it in 0.007 % of env-steps.
+(On random, uncertified guesses the two solves differ by 7e-6 median, 1.2e-3 max relative in
+float32.) Hence ``"auto"`` is :class:`hqp_jax.cascade.CascadeConfig`'s default. The CPU tests
+run the kernel in Pallas's interpret mode (``tests/test_kkt.py``: the same residuals as LU in
+float64 and float32).
 """
 
 from __future__ import annotations
