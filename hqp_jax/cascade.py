@@ -178,7 +178,8 @@ class CascadeConfig:
         if not isinstance(self.native, bool):
             raise TypeError(f"native must be a bool, got {self.native!r}")
         if self.held_capacity is not None and not (
-                isinstance(self.held_capacity, int) and self.held_capacity >= 1):
+                isinstance(self.held_capacity, int) and not isinstance(self.held_capacity, bool)
+                and self.held_capacity >= 1):
             raise ValueError(f"held_capacity must be None or an int >= 1, "
                              f"got {self.held_capacity!r}")
         if self.kkt not in kkt.METHODS:

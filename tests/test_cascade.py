@@ -395,6 +395,11 @@ def test_config_validation():
         controller.Controller(ROBOT, ((tasks.JointTask(dofs=(15,)),),))
     with pytest.raises(ValueError, match="non-empty"):
         controller.Controller(ROBOT, ())
+    for bad in (0, True, 2.0):  # a bool is an int in Python: refused, not taken as 1
+        with pytest.raises(ValueError, match="held_capacity must be None or an int"):
+            cascade.CascadeConfig(held_capacity=bad)
+    with pytest.raises(ValueError, match="kkt must be one of"):
+        cascade.CascadeConfig(kkt="cholesky")
 
 
 @background.job("f32_accuracy")
