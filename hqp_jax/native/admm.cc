@@ -48,30 +48,34 @@ T clip_scale(T s) {  // OSQP: norms below 1e-4 mean an empty row / column
 
 // In-place lower Cholesky of the (k, k) row-major matrix K; a non-positive pivot poisons the
 // factor with NaN (as LAPACK's potrf does in jax.scipy), which the callers' finiteness tests see.
+// With invd, also the reciprocal pivots 1 / L[j, j] (cho_solve multiplies by them: a division
+// in each step of its dependent chains cost ~2 µs of a polished 15 x 30 solve).
 template <typename T>
-void cholesky(T* K, int k) {
+void cholesky(T* K, int k, T* invd = nullptr) {
   for (int j = 0; j < k; ++j) {
     T d = K[j * k + j] - dot4(&K[j * k], &K[j * k], j);
     if (!(d > 0)) {
       std::fill(K, K + k * k, std::numeric_limits<T>::quiet_NaN());
+      if (invd) std::fill(invd, invd + k, std::numeric_limits<T>::quiet_NaN());
       return;
     }
     d = std::sqrt(d);
     K[j * k + j] = d;
     const T inv = T(1) / d;
+    if (invd) invd[j] = inv;
     for (int i = j + 1; i < k; ++i) {
       K[i * k + j] = (K[i * k + j] - dot4(&K[i * k], &K[j * k], j)) * inv;
     }
   }
 }
 
-// Solve (L L') v = b in place (L from cholesky()): forward substitution by rows of L (dot
-// products), back substitution with L' by rows of L too (axpy updates), both contiguous.
+// Solve (L L') v = b in place (L, invd from cholesky()): forward substitution by rows of L
+// (dot products), back substitution with L' by rows of L too (axpy updates), both contiguous.
 template <typename T>
-void cho_solve(const T* L, T* v, int k) {
-  for (int i = 0; i < k; ++i) v[i] = (v[i] - dot4(L + i * k, v, i)) / L[i * k + i];
+void cho_solve(const T* L, const T* invd, T* v, int k) {
+  for (int i = 0; i < k; ++i) v[i] = (v[i] - dot4(L + i * k, v, i)) * invd[i];
   for (int i = k - 1; i >= 0; --i) {
-    const T xi = v[i] / L[i * k + i];
+    const T xi = v[i] * invd[i];
     v[i] = xi;
     const T* r = L + i * k;
 #pragma omp simd
@@ -155,8 +159,8 @@ void colmax(const T* __restrict M, int rows, int cols, T* __restrict out) {
   }
 }
 
-// K += A' diag(w) A for the (m, n) row-major A (rank-one updates over contiguous rows); rows
-// with w = 0 are skipped.
+// K += A' diag(w) A on the lower triangle (j <= i: all that cholesky() reads) for the (m, n)
+// row-major A (rank-one updates over contiguous rows); rows with w = 0 are skipped.
 template <typename T>
 void add_gram(const T* A, const T* w, T* K, int m, int n) {
   for (int r = 0; r < m; ++r) {
@@ -166,7 +170,7 @@ void add_gram(const T* A, const T* w, T* K, int m, int n) {
       const T wi = w[r] * a[i];
       T* k = K + i * n;
 #pragma omp simd
-      for (int j = 0; j < n; ++j) k[j] += wi * a[j];
+      for (int j = 0; j <= i; ++j) k[j] += wi * a[j];
     }
   }
 }
@@ -473,7 +477,7 @@ class Solver {
       std::copy(Ps_.begin(), Ps_.end(), Kp_.begin());
       for (int i = 0; i < n; ++i) Kp_[i * n + i] += delta;
       add_gram(As_.data(), wt_.data(), Kp_.data(), m, n);  // P~ + delta I + prho Aw' Aw
-      cholesky(Kp_.data(), n);
+      cholesky(Kp_.data(), n, kpinvd_.data());
       matvec(Ast_.data(), b_.data(), rhs0_.data(), n, m);  // Aw' b (b = 0 off the active set)
       for (int j = 0; j < n; ++j) rhs0_[j] = prho * rhs0_[j] - qs_[j];
       kp_valid_ = true;
@@ -484,7 +488,7 @@ class Solver {
     for (int64_t k = 0; k < s_.polish_iters; ++k) {
       matvec(Ast_.data(), oy_.data(), t, n, m);  // Aw' y (y = 0 off the active set)
       for (int j = 0; j < n; ++j) t[j] = delta * ox_[j] + rhs0_[j] - t[j];
-      cho_solve(Kp_.data(), t, n);
+      cho_solve(Kp_.data(), kpinvd_.data(), t, n);
       std::copy(t, t + n, ox_.begin());
       matvec(As_.data(), ox_.data(), oz_.data(), m, n);
       for (int i = 0; i < m; ++i) oy_[i] = act_[i] * (oy_[i] + prho * (oz_[i] - b_[i]));
@@ -538,6 +542,7 @@ class Solver {
   std::vector<T> act_, b_, rhs0_, sx_, sy_, sz_, ox_, oz_, oy_;
   std::vector<T> Kp_ = std::vector<T>(size_t(n_) * n_), Kinv_ = std::vector<T>(size_t(n_) * n_);
   std::vector<T> wt_ = std::vector<T>(m_), rinv_ = std::vector<T>(m_);
+  std::vector<T> kpinvd_ = std::vector<T>(n_);  // 1 / diag of the polish factor
   std::vector<T> At_ = std::vector<T>(size_t(m_) * n_), Ast_ = std::vector<T>(size_t(m_) * n_);
   std::vector<T> cx_ = std::vector<T>(n_), cz_ = std::vector<T>(m_), cy_ = std::vector<T>(m_);
 };
