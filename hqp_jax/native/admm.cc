@@ -131,7 +131,7 @@ void matvec(const T* __restrict M, const T* __restrict v, T* __restrict out, int
       for (int b = 0; b < 4; ++b) s[b] += L::load(r0 + b * cols + j) * x;
     }
     for (int b = 0; b < 4; ++b) {
-      T t = (s[b][0] + s[b][2]) + (s[b][1] + s[b][3]);
+      T t = L::sum(s[b]);
       const T* r = r0 + b * cols;
       for (int j = c4; j < cols; ++j) t += r[j] * v[j];
       out[i + b] = t;
@@ -192,7 +192,7 @@ T scale_row(T* __restrict r, T c, const T* __restrict d, int n, T* __restrict co
       L::store(col + j, cv < v ? v : cv);
     }
   }
-  T out = vmax(vmax(mx[0], mx[2]), vmax(mx[1], mx[3]));
+  T out = L::max(mx);
   for (; j < n; ++j) {
     r[j] *= c * d[j];
     const T a = std::abs(r[j]);

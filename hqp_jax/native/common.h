@@ -43,6 +43,8 @@ struct Lanes {
     return v;
   }
   static void store(T* p, const V& v) { std::memcpy(p, &v, sizeof(V)); }
+  static T sum(const V& v) { return (v[0] + v[2]) + (v[1] + v[3]); }
+  static T max(const V& v) { return vmax(vmax(v[0], v[2]), vmax(v[1], v[3])); }
 };
 
 template <typename T>
@@ -55,7 +57,7 @@ inline T inf_norm(const T* v, int k) {
     a = a < 0 ? -a : a;
     s = s < a ? a : s;
   }
-  T r = vmax(vmax(s[0], s[2]), vmax(s[1], s[3]));
+  T r = L::max(s);
   for (; i < k; ++i) r = vmax(r, std::abs(v[i]));
   return r;
 }
@@ -79,7 +81,7 @@ inline T dot4(const T* a, const T* b, int k) {
   typename L::V s = {};
   int i = 0;
   for (; i + 4 <= k; i += 4) s += L::load(a + i) * L::load(b + i);
-  T r = (s[0] + s[2]) + (s[1] + s[3]);
+  T r = L::sum(s);
   for (; i < k; ++i) r += a[i] * b[i];
   return r;
 }
