@@ -28,10 +28,11 @@ How the levels are solved (this is where we go beyond the paper; ``../shared/DES
 * Hand-over by **null-space elimination**: the rows level k must keep — all higher task rows and
   every bound row whose multiplier was clearly non-zero at a higher level (by complementary
   slackness such a bound is active at *every* optimum of that level, so it is frozen exactly) —
-  are stacked, row-normalized, and their null space ``Z`` (an orthonormal basis from ``eigh``,
-  fixed shape n_x × n_x with masked columns) parametrizes ``x = x_{k−1} + Z z``. The higher
-  levels' achieved task values then hold by construction, to round-off, and lower levels do not
-  face the degenerate feasible sets that pinned equality rows + active bounds create.
+  are stacked, row-normalized, and their null space ``Z`` (an orthonormal basis from ``eigh`` or
+  a rank-revealing Gram–Schmidt, :mod:`hqp_jax.nullspace`; fixed shape n_x × n_x with masked
+  columns) parametrizes ``x = x_{k−1} + Z z``. The higher levels' achieved task values then hold
+  by construction, to round-off, and lower levels do not face the degenerate feasible sets that
+  pinned equality rows + active bounds create.
 * Each reduced QP is solved by the fixed-iteration ADMM of :mod:`hqp_jax.qp` (with polish),
   warm-started from the previous control step's level solution.
 
@@ -42,7 +43,6 @@ changes — q̈ as variables and the dynamics as equality rows (hqp) versus neit
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from collections.abc import Sequence
 from typing import NamedTuple
@@ -51,7 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hqp_jax import ipm, kkt, precision
+from hqp_jax import ipm, kkt, nullspace, precision
 from hqp_jax import qp as qpsolve
 from hqp_jax.dynamics import Terms
 from hqp_jax.tasks import TaskRows
@@ -125,8 +125,13 @@ class CascadeConfig:
             LU), ``"sweep"`` (explicit inverse by diagonally pivoted Gauss–Jordan sweeps; one
             Pallas kernel per level on a GPU) or ``"auto"`` (default: sweep on a GPU, LU
             elsewhere; on an H100 at 16 384 envs the cascade's 503 → 383 ns per env per step).
-        rank_tol: eigenvalue threshold (relative to the largest) of the row-normalized Gram
-            matrix below which a direction counts as free (null space).
+        null_space: how the pinned rows' null space is computed (:mod:`hqp_jax.nullspace`):
+            ``"eigh"`` (the Gram matrix's eigenvectors), ``"gram_schmidt"`` (row-pivoted,
+            rank-revealing; one Pallas kernel per level on a GPU) or ``"auto"`` (default:
+            Gram–Schmidt on a GPU, eigh elsewhere).
+        rank_tol: threshold on the squared singular values of the row-normalized pinned rows
+            (eigh: eigenvalues of their Gram matrix relative to max(1, the largest);
+            Gram–Schmidt: the pivot residuals²) below which a direction counts as free.
         freeze_tol: a bound row is frozen for lower levels when its multiplier exceeds
             ``freeze_tol · (1 + ‖y‖_∞)`` and it is active to ``active_tol``.
         active_tol: primal activity tolerance for freezing (relative to ``1 + |bound|``).
@@ -148,6 +153,7 @@ class CascadeConfig:
     native: bool = False
     held_capacity: int | None = None
     kkt: str = "auto"
+    null_space: str = "auto"
     rank_tol: float = 1e-11
     freeze_tol: float = 1e-7
     active_tol: float = 1e-6
@@ -184,6 +190,9 @@ class CascadeConfig:
                              f"got {self.held_capacity!r}")
         if self.kkt not in kkt.METHODS:
             raise ValueError(f"kkt must be one of {kkt.METHODS}, got {self.kkt!r}")
+        if self.null_space not in nullspace.METHODS:
+            raise ValueError(f"null_space must be one of {nullspace.METHODS}, "
+                             f"got {self.null_space!r}")
         if not self.fallback and not self.fast_path_everywhere:
             raise ValueError("fallback=False needs warm_active_set=True and interior-point "
                              "settings for every level (it drops the interior point's fallback "
@@ -342,59 +351,8 @@ def _layout(config: CascadeConfig, terms: Terms, bounds: Bounds, L: jax.Array,
     )
 
 
-def _null_basis(R: jax.Array, n_x: int, rank_tol: float) -> tuple[jax.Array, jax.Array]:
-    """Orthonormal null-space basis of the rows R (r, n_x) with fixed shape (n_x, n_x).
-
-    Rows are normalized (zero rows stay zero), the Gram matrix ``R̂ᵀR̂`` is diagonalized, and
-    eigenvectors with eigenvalue ≤ ``rank_tol · max(1, λ_max)`` are kept; the others' columns
-    are zeroed. Returns (Z, dimension of the null space).
-
-    Differentiable (see :func:`_null_basis_normalized`): the basis moves with the subspace.
-    """
-    if R.shape[0] == 0:
-        return jnp.eye(n_x, dtype=R.dtype), jnp.asarray(n_x, jnp.int32)
-    # ‖row‖ with a safe derivative at zero rows (the unmasked sqrt has an infinite one there).
-    sq = jnp.sum(R * R, axis=1, keepdims=True)
-    nonzero = sq > 0
-    norms = jnp.sqrt(jnp.where(nonzero, sq, 1.0))
-    Rn = jnp.where(nonzero, R / norms, 0.0)
-    # The numerically-zero eigenvalues of the Gram matrix sit at ~n·ε of its scale: in
-    # float32 (ε ≈ 1.2e-7) far above the float64-sized default rank_tol.
-    tol = max(rank_tol, 100.0 * float(jnp.finfo(R.dtype).eps))
-    Z, free = _null_basis_normalized(Rn, tol)
-    return Z, jnp.sum(free).astype(jnp.int32)
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
-def _null_basis_normalized(Rn: jax.Array, rank_tol: float) -> tuple[jax.Array, jax.Array]:
-    """``(Z, free)``: null-space basis of the normalized rows Rn (r, n_x) from ``eigh`` of the
-    Gram matrix ``G = RnᵀRn``, masked columns zero; ``free`` (n_x,) the 0/1 column mask.
-
-    ``eigh``'s own derivative divides by eigenvalue gaps, and the null-space eigenvalues are
-    all (numerically) zero, so it is NaN/inf here. A basis of a subspace is defined only up to
-    a rotation within it, and everything downstream (the reduced QPs' solution x = x₀ + Z z)
-    is invariant to that rotation, so any derivative consistent with the moving subspace is
-    right. This rule takes ``dZ = −G⁺ Rnᵀ dRn Z``: it keeps ``Zᵀ dZ = 0`` (orthonormality to
-    first order) and ``d(Rn Z) = 0`` where Rn has full row rank — the derivative of the
-    null-space projector ``Π = I − Rn⁺Rn`` applied to Z, ``dZ = dΠ Z``, at constant rank.
-    """
-    lam, V = jnp.linalg.eigh(Rn.T @ Rn)
-    free = lam <= rank_tol * jnp.maximum(1.0, lam[-1])
-    return V * free[None, :].astype(Rn.dtype), free.astype(Rn.dtype)
-
-
-@_null_basis_normalized.defjvp
-@precision.highest
-def _null_basis_normalized_jvp(rank_tol, primals, tangents):
-    (Rn,), (dRn,) = primals, tangents
-    lam, V = jnp.linalg.eigh(Rn.T @ Rn)
-    free = lam <= rank_tol * jnp.maximum(1.0, lam[-1])
-    Z = V * free[None, :].astype(Rn.dtype)
-    inv = jnp.where(free, 0.0, 1.0 / jnp.where(free, 1.0, lam))  # G⁺ on the row space
-    Ginv = (V * inv[None, :]) @ V.T
-    dZ = -Ginv @ (Rn.T @ (dRn @ Z))
-    mask = free.astype(Rn.dtype)
-    return (Z, mask), (dZ, jnp.zeros_like(mask))
+def _null_basis(config: CascadeConfig, R: jax.Array, n_x: int) -> tuple[jax.Array, jax.Array]:
+    return nullspace.null_basis(R, n_x, config.rank_tol, config.null_space)
 
 
 class _FastPath(NamedTuple):
@@ -704,19 +662,19 @@ def _hierarchy(config, terms, levels, bounds, state, L, Minv):
             hi = jnp.concatenate([hi, c - bounds.slack_min[k]])
             eqk = jnp.concatenate([eqk, jnp.zeros(G.shape[0], bool)])
         R = jnp.concatenate(pins) if pins else jnp.zeros((0, lay.n_x), x.dtype)
-        Z, n_free = _null_basis(R, lay.n_x, config.rank_tol)
+        Z, n_free = _null_basis(config, R, lay.n_x)
         x, sol = _reduced_solve(
             G.T @ G, -G.T @ c, C, lo, hi, x, Z, state.x[k], state.y[k], config.qp,
             eq_rows if k == 0 else (), config.warm_active_set, batch)
         frozen = _frozen(config, sol.y, C @ x, lo, hi, eqk)
         if k == 0 and eq_rows:
-            pins.append(C * eq_mask[:, None])  # zero rows are ignored by _null_basis
+            pins.append(C * eq_mask[:, None])  # zero rows are ignored by null_basis
         pins += [G, C * frozen[:, None]]
         infos.append(_info(sol, frozen, n_free, _fast_path(config, config.qp)))
         xs.append(x)
         ys.append(sol.y)
     R = jnp.concatenate(pins)
-    Z, n_free = _null_basis(R, lay.n_x, config.rank_tol)
+    Z, n_free = _null_basis(config, R, lay.n_x)
     C, lo, hi = lay.rows_C, lo_low, hi_low
     reg_settings = config.reg_qp or config.qp
     x, sol = _reduced_solve(lay.reg_P, lay.reg_q, C, lo, hi, x, Z, state.x[-1], state.y[-1],

@@ -331,10 +331,12 @@ def test_one_and_three_levels_with_mixed_tasks():
 
 
 @pytest.mark.timeout(300)
-def test_grad_through_cascade_matches_finite_difference():
-    """d(Σ τ²)/d kp through the cascade (unrolled ADMM) vs central differences: 1e-4 rel."""
+@pytest.mark.parametrize("null_space", ["eigh", "gram_schmidt"])
+def test_grad_through_cascade_matches_finite_difference(null_space):
+    """d(Σ τ²)/d kp through the cascade vs central differences: 1e-4 rel, with either
+    null-space method (each with its own derivative rule, hqp_jax.nullspace)."""
     t = jax.tree.map(lambda a: a[0], random_terms(1, seed=7))
-    ctrl = BASE
+    ctrl = config("rhqp", null_space=null_space)
     p0 = random_params(ctrl, jax.tree.map(lambda a: a[None], t), seed=8, tight=False)
     p0 = jax.tree.map(lambda a: a[0], p0)
 
@@ -400,6 +402,8 @@ def test_config_validation():
             cascade.CascadeConfig(held_capacity=bad)
     with pytest.raises(ValueError, match="kkt must be one of"):
         cascade.CascadeConfig(kkt="cholesky")
+    with pytest.raises(ValueError, match="null_space must be one of"):
+        cascade.CascadeConfig(null_space="svd")
 
 
 @background.job("f32_accuracy")
@@ -414,8 +418,9 @@ def _f32_accuracy_run(folder):
 def test_float32_matches_float64(background_result):
     """The float32 cascade (the GPU setting) on 20 random states with level-1 targets 2 cm off:
     torque within 1e-4 relative of float64 (measured 5e-6), the same null-space dimension at
-    every level and status OK (the rank and active-set thresholds scale with the dtype's ε;
-    float64-sized ones once made float32 lose level 2's freedom: 8 % median torque error).
+    every level and status OK, with either null-space method (the rank and active-set
+    thresholds scale with the dtype's ε; float64-sized ones once made float32 lose level 2's
+    freedom: 8 % median torque error).
     Run in a subprocess (the test session has x64 on), a background job."""
     res = background_result
     assert res.returncode == 0, res.stderr[-2000:]
@@ -423,3 +428,7 @@ def test_float32_matches_float64(background_result):
     assert out["max_rel_err"] <= 1e-4, out
     assert out["same_null_space"], out
     assert all(s == cascade.OK for s in out["status"]), out
+    # The same with the GPU's null spaces (null_space="gram_schmidt"): measured 5e-6.
+    assert out["max_rel_err_gs"] <= 1e-4, out
+    assert out["same_null_space_gs"], out
+    assert all(s == cascade.OK for s in out["status_gs"]), out

@@ -1,0 +1,224 @@
+"""Orthonormal null-space bases of the cascade's pinned rows, with a derivative.
+
+Level k of the cascade optimizes over ``x = x_{k−1} + Z z`` where the columns of ``Z`` span the
+null space of every row the higher levels pinned (:mod:`hqp_jax.cascade`). Rows are normalized
+first (zero rows stay zero), so a row's scale never decides the rank. ``Z`` has the fixed shape
+``(n, n)``: its first ``d`` columns are an orthonormal basis of the null space, the others zero,
+with ``d`` decided by a threshold on squared singular values (``rank_tol``).
+
+Two methods, the same subspace to round-off where the rank is clear:
+
+* ``"eigh"`` — diagonalize the Gram matrix ``G = R̂ᵀR̂`` and keep the eigenvectors with
+  ``λ ≤ rank_tol · max(1, λ_max)``. One LAPACK ``syevd`` on the CPU (~15 µs at 15 × 15); on a
+  GPU a batched Jacobi ``eigh`` that cost 82 ns per env on an H100 at batch 16 384, twice per
+  control step — the largest part of the batched cascade after the KKT solves.
+* ``"gram_schmidt"`` — a rank-revealing, row-pivoted Gram–Schmidt: ``n`` steps, each taking the
+  row with the largest residual ‖r̂_i‖², accepting it as the next row-space direction ``q_t`` if
+  that residual² exceeds ``rank_tol`` (rows are unit-norm, so this is relative to the largest
+  row), re-orthogonalizing it against the earlier ``q`` (Gram–Schmidt twice), and projecting it
+  out of every row. The complement is built the same way from the coordinate vectors ``e_j``
+  (pivoted on the largest residual, re-orthogonalized against the row space and the earlier
+  columns), so its ``n − k`` columns are well conditioned: at step t the largest residual² is
+  ≥ (n − k − t)/n. Written with masks only (no dynamic indexing), so the same code lowers to
+  one Pallas (Triton) kernel per batch on a GPU, one env per program; elsewhere it runs as plain
+  JAX (the kernel's reference in the CPU tests, interpret mode).
+
+The thresholds differ slightly in meaning: a pivoted residual brackets the next singular value
+within modest factors, so near a rank change the two methods may decide differently (both are
+valid bases of a subspace of that rank; the cascade's result is the same where the rank is
+clear). ``method="auto"`` picks ``"gram_schmidt"`` on a GPU and ``"eigh"`` elsewhere.
+
+Derivative (custom JVP, both methods): a basis of a subspace is defined only up to a rotation
+within it, and everything downstream (``x = x₀ + Z z``) is invariant to that rotation, so any
+derivative consistent with the moving subspace is right. ``eigh``'s own derivative divides by
+the (zero) gaps between the null-space eigenvalues, so the rule is instead the derivative of the
+null-space projector at constant rank applied to Z: ``dZ = −R̂⁺ dR̂ Z``. It keeps ``Zᵀ dZ = 0``
+and ``d(R̂ Z) = 0`` where R̂ has full row rank. ``R̂⁺`` restricted to the kept row space is
+``G⁺R̂ᵀ`` from the eigenvalues (``"eigh"``) or ``Qᵀ (B ᵀB)⁻¹ Bᵀ`` with ``Q`` the accepted
+Gram–Schmidt directions and ``B = R̂ Qᵀ`` (``"gram_schmidt"``).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from hqp_jax import precision
+
+METHODS = ("auto", "eigh", "gram_schmidt")
+
+
+def resolve(method: str) -> str:
+    """``"auto"`` → ``"gram_schmidt"`` on a GPU backend, ``"eigh"`` otherwise."""
+    if method not in METHODS:
+        raise ValueError(f"null-space method must be one of {METHODS}, got {method!r}")
+    if method == "auto":
+        return "gram_schmidt" if jax.default_backend() == "gpu" else "eigh"
+    return method
+
+
+def null_basis(R: jax.Array, n_x: int, rank_tol: float,
+               method: str = "eigh") -> tuple[jax.Array, jax.Array]:
+    """Orthonormal null-space basis of the rows ``R`` (r, n_x), fixed shape (n_x, n_x).
+
+    Args:
+        R: (r, n_x) rows to keep (any scale; zero rows are ignored).
+        n_x: decision dimension (static).
+        rank_tol: threshold on squared singular values of the normalized rows; raised to
+            ``100 ε`` of the dtype (in float32 the numerically-zero ones sit far above the
+            float64-sized default).
+        method: ``"eigh"`` | ``"gram_schmidt"`` | ``"auto"`` (module docstring).
+
+    Returns:
+        Z: (n_x, n_x), first ``d`` columns an orthonormal null-space basis, the rest zero.
+        d: () int32, the null-space dimension.
+    """
+    method = resolve(method)
+    if R.shape[0] == 0:
+        return jnp.eye(n_x, dtype=R.dtype), jnp.asarray(n_x, jnp.int32)
+    # ‖row‖ with a safe derivative at zero rows (the unmasked sqrt has an infinite one there).
+    sq = jnp.sum(R * R, axis=1, keepdims=True)
+    nonzero = sq > 0
+    norms = jnp.sqrt(jnp.where(nonzero, sq, 1.0))
+    Rn = jnp.where(nonzero, R / norms, 0.0)
+    tol = max(rank_tol, 100.0 * float(jnp.finfo(R.dtype).eps))
+    Z, free = _basis_normalized(Rn, tol, method)
+    return Z, jnp.sum(free).astype(jnp.int32)
+
+
+def _primal(Rn, rank_tol, method):
+    """``(Z, free, Rpinv_op)``: Rpinv_op(v) applies ``R̂⁺`` (on the kept row space) to (r, ·)."""
+    if method == "eigh":
+        lam, V = jnp.linalg.eigh(Rn.T @ Rn)
+        free = lam <= rank_tol * jnp.maximum(1.0, lam[-1])
+        Z = V * free[None, :].astype(Rn.dtype)
+
+        def pinv(v):
+            inv = jnp.where(free, 0.0, 1.0 / jnp.where(free, 1.0, lam))  # G⁺ on the row space
+            return (V * inv[None, :]) @ (V.T @ (Rn.T @ v))
+
+        return Z, free.astype(Rn.dtype), pinv
+    Z, free, Q, kept = gram_schmidt(Rn, rank_tol)
+
+    def pinv(v):
+        B = Rn @ Q.T  # (r, n): the rows in the accepted directions (zero columns elsewhere)
+        S = B.T @ B + jnp.diag(1.0 - kept)
+        return Q.T @ jnp.linalg.solve(S, B.T @ v)
+
+    return Z, free, pinv
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2))
+def _basis_normalized(Rn: jax.Array, rank_tol: float, method: str):
+    """``(Z, free)`` of the normalized rows Rn (r, n); ``free`` (n,) the 0/1 column mask."""
+    Z, free, _ = _primal(Rn, rank_tol, method)
+    return Z, free
+
+
+@_basis_normalized.defjvp
+@precision.highest
+def _basis_normalized_jvp(rank_tol, method, primals, tangents):
+    (Rn,), (dRn,) = primals, tangents
+    Z, free, pinv = _primal(Rn, rank_tol, method)
+    dZ = -pinv(dRn @ Z)
+    return (Z, free), (dZ, jnp.zeros_like(free))
+
+
+def gram_schmidt(Rn: jax.Array, rank_tol: float):
+    """Row-pivoted, rank-revealing Gram–Schmidt of the unit (or zero) rows Rn (r, n).
+
+    Runs as one Pallas kernel on a GPU, as plain JAX elsewhere.
+
+    Returns:
+        Z: (n, n) null-space basis, first ``n − k`` columns orthonormal, the rest zero.
+        free: (n,) 0/1, Z's column mask.
+        Q: (n, n) the accepted row-space directions as rows, first ``k`` orthonormal.
+        kept: (n,) 0/1, Q's row mask.
+    """
+    if jax.default_backend() == "gpu":
+        return gram_schmidt_pallas(Rn, rank_tol)
+    return _gram_schmidt(Rn, Rn.shape[1], rank_tol)
+
+
+def _gram_schmidt(Rn: jax.Array, n: int, rank_tol: float):
+    """:func:`gram_schmidt` on rows padded to (Rp, N) (zero padding, ``n`` the true width);
+    masks only, so that it lowers to Triton. Returns the (N, N) / (N,) arrays."""
+    Rp, N = Rn.shape
+    dt = Rn.dtype
+    ridx = jax.lax.broadcasted_iota(jnp.int32, (Rp,), 0)
+    rgrid = jax.lax.broadcasted_iota(jnp.int32, (Rp, N), 0)
+    sq_r = jax.lax.broadcasted_iota(jnp.int32, (N, N), 0)
+    sq_c = jax.lax.broadcasted_iota(jnp.int32, (N, N), 1)
+    idx = jax.lax.broadcasted_iota(jnp.int32, (N,), 0)
+    E = jnp.where((sq_r == sq_c) & (sq_r < n), 1.0, 0.0).astype(dt)  # candidates e_j, j < n
+    Q = jnp.zeros((N, N), dt)
+    k = jnp.zeros((), jnp.int32)
+
+    def orth(v, B, axis):
+        # v − Bᵀ(B v) with B's directions along ``axis`` (0: rows of B, 1: columns of B)
+        if axis == 0:
+            return v - jnp.sum(B * jnp.sum(B * v[None, :], axis=1)[:, None], axis=0)
+        return v - jnp.sum(B * jnp.sum(B * v[:, None], axis=0)[None, :], axis=1)
+
+    def unit(v, ok):
+        s = jnp.sum(v * v)
+        good = ok & (s > 0)
+        return v * jnp.where(good, 1.0 / jnp.sqrt(jnp.where(good, s, 1.0)), 0.0)
+
+    def row_step(t, carry):  # row space: pivot on the largest residual
+        R, E, Q, k = carry
+        nrm = jnp.sum(R * R, axis=1)
+        m = jnp.max(nrm)
+        i = jnp.min(jnp.where(nrm == m, ridx, Rp))
+        v = jnp.sum(jnp.where(rgrid == i, R, 0.0), axis=0)
+        accept = m > rank_tol
+        v = unit(orth(v, Q, 0), accept)  # the second Gram–Schmidt pass
+        Q = jnp.where(sq_r == t, v[None, :], Q)
+        R = R - jnp.sum(R * v[None, :], axis=1)[:, None] * v[None, :]
+        E = E - jnp.sum(E * v[None, :], axis=1)[:, None] * v[None, :]
+        return R, E, Q, k + accept.astype(jnp.int32)
+
+    def complement_step(t, carry):  # complement: pivot on the largest residual of e_j
+        E, Z = carry
+        nrm = jnp.sum(E * E, axis=1)
+        m = jnp.max(nrm)
+        j = jnp.min(jnp.where(nrm == m, idx, N))
+        v = jnp.sum(jnp.where(sq_r == j, E, 0.0), axis=0)
+        v = unit(orth(orth(v, Q, 0), Z, 1), t < n - k)
+        Z = jnp.where(sq_c == t, v[:, None], Z)
+        E = E - jnp.sum(E * v[None, :], axis=1)[:, None] * v[None, :]
+        return E, Z
+
+    # Loops, not unrolled: the same speed on a GPU, and a fraction of the CPU compile time.
+    _, E, Q, k = jax.lax.fori_loop(0, n, row_step, (Rn, E, Q, k))
+    _, Z = jax.lax.fori_loop(0, n, complement_step, (E, jnp.zeros((N, N), dt)))
+    free = (idx < n - k).astype(dt)
+    kept = (idx < k).astype(dt)
+    return Z, free, Q, kept
+
+
+def gram_schmidt_pallas(Rn: jax.Array, rank_tol: float, interpret: bool = False):
+    """:func:`gram_schmidt` as one Pallas kernel (one program per env under ``vmap``)."""
+    from jax.experimental import pallas as pl
+
+    r, n = Rn.shape
+    N = max(16, 1 << (n - 1).bit_length())  # Triton blocks: powers of two
+    Rp = max(16, 1 << (r - 1).bit_length())
+    Rpad = jnp.zeros((Rp, N), Rn.dtype).at[:r, :n].set(Rn)
+
+    def kernel(r_ref, z_ref, f_ref, q_ref, k_ref):
+        z_ref[...], f_ref[...], q_ref[...], k_ref[...] = _gram_schmidt(r_ref[...], n, rank_tol)
+
+    params = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as plt
+
+        # ~32 values of the row block per thread
+        warps = max(1, min(8, Rp * N // 1024))
+        params = dict(compiler_params=plt.CompilerParams(num_warps=warps))
+    sq, vec = jax.ShapeDtypeStruct((N, N), Rn.dtype), jax.ShapeDtypeStruct((N,), Rn.dtype)
+    call = pl.pallas_call(kernel, out_shape=(sq, vec, sq, vec), interpret=interpret, **params)
+    Z, free, Q, kept = call(Rpad)
+    return Z[:n, :n], free[:n], Q[:n, :n], kept[:n]

@@ -1,0 +1,146 @@
+"""Null-space bases of the pinned rows (hqp_jax.nullspace): the rank-revealing Gram–Schmidt
+(plain JAX and its Pallas kernel in interpret mode) against ``eigh`` on rank-deficient row
+stacks shaped like the cascade's, their derivative against central finite differences, and
+the cascade's torque with either method (float64 unless stated; tolerances per test)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hqp_jax import nullspace
+
+
+def _stacks(count, n=15, r=40, seed=0):
+    """Row stacks like a level's pins: r rows of rank 1…n−1 with ~30 % zero rows (unfrozen
+    bound rows), duplicated rows and rows of very different scales (task vs bound rows). Only
+    stacks whose rank is clear in float32 too are kept (smallest non-zero singular value of
+    the normalized rows ≥ 0.03, i.e. σ² ≥ 75× float32's threshold): near a rank change the
+    methods may decide differently (hqp_jax.nullspace)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    while len(out) < count:
+        rank = int(rng.integers(1, n))
+        A = rng.normal(size=(r, rank)) @ rng.normal(size=(rank, n))
+        A *= 10.0 ** rng.uniform(-2, 2, size=(r, 1))
+        A[rng.uniform(size=r) < 0.3] = 0.0
+        A[-1] = 3.0 * A[0]
+        Rn = A / np.maximum(np.linalg.norm(A, axis=1, keepdims=True), 1e-300)
+        s = np.linalg.svd(Rn, compute_uv=False)
+        if np.linalg.matrix_rank(A) == rank and s[rank - 1] >= 0.03:
+            out.append(A)
+    return np.stack(out)
+
+
+def _check(R, Z, d, tol):
+    n = R.shape[1]
+    true_rank = np.linalg.matrix_rank(R)
+    assert int(d) == n - true_rank
+    mask = (np.arange(n) < int(d)).astype(float)
+    Z = np.asarray(Z, float)
+    assert np.max(np.abs(Z.T @ Z - np.diag(mask))) <= tol  # orthonormal, the rest zero
+    Rn = R / np.maximum(np.linalg.norm(R, axis=1, keepdims=True), 1e-300)
+    assert np.max(np.abs(Rn @ Z)) <= tol  # in the null space
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("dtype,tol", [(jnp.float64, 1e-12), (jnp.float32, 1e-4)])
+def test_gram_schmidt_equals_eigh(dtype, tol):
+    """On 24 stacks: both methods find the true rank, orthonormal columns in the rows' null
+    space and the same projector ZZᵀ, each to ``tol`` (1e-12 float64, 1e-4 float32; measured
+    eigh / Gram–Schmidt: orthonormality 2.3e-15 / 5.6e-16 and 1.1e-6 / 2.4e-7, ‖R̂Z‖ 2.3e-15 /
+    2.8e-16 and 9.9e-7 / 1.2e-7, projectors 1.7e-14 and 4.5e-6 apart); the Pallas kernel
+    (interpret mode) spans the plain-JAX Gram–Schmidt's subspaces (ZZᵀ and QᵀQ) to 1e-12 with
+    the same masks (float64)."""
+    Rs = _stacks(24)
+    R = jnp.asarray(Rs, dtype)
+    n = Rs.shape[2]
+    basis = jax.jit(jax.vmap(lambda R, m: nullspace.null_basis(R, n, 1e-11, m),
+                             in_axes=(0, None)), static_argnums=1)
+    Ze, de = basis(R, "eigh")
+    Zg, dg = basis(R, "gram_schmidt")
+    for i in range(len(Rs)):
+        _check(Rs[i], Ze[i], de[i], tol)
+        _check(Rs[i], Zg[i], dg[i], tol)
+        P_e, P_g = (np.asarray(Z, float) @ np.asarray(Z, float).T for Z in (Ze[i], Zg[i]))
+        assert np.max(np.abs(P_e - P_g)) <= tol
+    if dtype == jnp.float64:
+        Rn = R / jnp.linalg.norm(R, axis=2, keepdims=True).clip(1e-300)
+        plain = jax.vmap(lambda R: nullspace.gram_schmidt(R, 1e-11))(Rn)
+        kern = jax.vmap(lambda R: nullspace.gram_schmidt_pallas(R, 1e-11, interpret=True))(Rn)
+        # Tied pivots (the duplicated rows) may be broken differently by the kernel's padded
+        # reductions: compare the masks and the spanned subspaces, not the bases.
+        (Zp, fp, Qp, kp), (Zk, fk, Qk, kk) = plain, kern
+        assert np.array_equal(np.asarray(fp), np.asarray(fk))
+        assert np.array_equal(np.asarray(kp), np.asarray(kk))
+        proj = lambda A: np.einsum("bij,bkj->bik", A, A)  # noqa: E731
+        np.testing.assert_allclose(proj(np.asarray(Zk)), proj(np.asarray(Zp)), rtol=0, atol=1e-12)
+        proj_rows = lambda A: np.einsum("bji,bjk->bik", A, A)  # noqa: E731
+        np.testing.assert_allclose(proj_rows(np.asarray(Qk)), proj_rows(np.asarray(Qp)), rtol=0,
+                                   atol=1e-12)
+
+def test_empty_and_full_rank_rows():
+    """No pins → the identity; full-rank pins → d = 0 and Z = 0; zero rows are ignored."""
+    n = 6
+    for m in ("eigh", "gram_schmidt"):
+        Z, d = nullspace.null_basis(jnp.zeros((0, n)), n, 1e-11, m)
+        assert int(d) == n and np.array_equal(np.asarray(Z), np.eye(n))
+        R = jnp.concatenate([jnp.asarray(np.random.default_rng(1).normal(size=(n, n))),
+                             jnp.zeros((3, n))])
+        Z, d = nullspace.null_basis(R, n, 1e-11, m)
+        assert int(d) == 0 and np.max(np.abs(np.asarray(Z))) == 0.0
+        Z, d = nullspace.null_basis(jnp.zeros((4, n)), n, 1e-11, m)
+        assert int(d) == n and np.allclose(np.asarray(Z) @ np.asarray(Z).T, np.eye(n))
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("method", ["eigh", "gram_schmidt"])
+def test_projector_derivative_matches_finite_differences(method):
+    """d(ZZᵀ)/dR along a rank-preserving direction (the dependent rows move with the ones they
+    depend on) vs central differences (step 1e-6): 1e-6 relative to the largest entry, on 5
+    stacks of rank 9 in 15 columns."""
+    rng = np.random.default_rng(3)
+    n = 15
+    proj = jax.jit(lambda R: (lambda Z: Z @ Z.T)(nullspace.null_basis(R, n, 1e-11, method)[0]))
+    for _ in range(5):
+        B = rng.normal(size=(9, n))
+        W = rng.normal(size=(4, 9))
+        R = np.vstack([B, W @ B, np.zeros((3, n))])
+        dB = rng.normal(size=B.shape)
+        dR = np.vstack([dB, W @ dB, np.zeros((3, n))])
+        _, t = jax.jvp(proj, (jnp.asarray(R),), (jnp.asarray(dR),))
+        eps = 1e-6
+        fd = (proj(jnp.asarray(R + eps * dR)) - proj(jnp.asarray(R - eps * dR))) / (2 * eps)
+        err = float(jnp.max(jnp.abs(t - fd)))
+        assert err <= 1e-6 * float(jnp.max(jnp.abs(fd))), err
+
+
+def test_resolve():
+    assert nullspace.resolve("auto") == (
+        "gram_schmidt" if jax.default_backend() == "gpu" else "eigh")
+    with pytest.raises(ValueError, match="null-space method"):
+        nullspace.resolve("svd")
+
+
+@pytest.mark.timeout(900)
+@pytest.mark.parametrize("formulation", ["rhqp", "hqp"])
+def test_cascade_torque_is_the_same_with_either_method(formulation):
+    """The cascade's τ with ``null_space="gram_schmidt"`` equals ``"eigh"``'s to 1e-8 relative
+    (‖Δτ‖∞ / max(1, ‖τ‖∞)) on 40 random states with tight bounds (active bounds in most, level
+    1 often infeasible), with the same null-space dimension at every level (measured on 80
+    states: max 4.2e-11 rhqp, 3.0e-10 hqp)."""
+    import test_cascade as tc
+
+    states = tc.random_terms(40, seed=0)
+    params = tc.random_params(tc.BASE, states, seed=1)
+    out = {}
+    for m in ("eigh", "gram_schmidt"):
+        tau, info, _ = tc.batched(tc.config(formulation, null_space=m))(states, params)
+        out[m] = (np.asarray(tau), info)
+    (te, ie), (tg, ig) = out["eigh"], out["gram_schmidt"]
+    rel = np.max(np.abs(te - tg), axis=1) / np.maximum(1.0, np.max(np.abs(te), axis=1))
+    print(f"{formulation}: eigh vs gram_schmidt max {rel.max():.2e}, median {np.median(rel):.2e}")
+    assert rel.max() <= 1e-8
+    for a, b in zip(ie.levels, ig.levels, strict=True):
+        assert np.array_equal(np.asarray(a.n_free), np.asarray(b.n_free))
+    assert np.all(np.asarray(ig.status) == np.asarray(ie.status))
