@@ -53,6 +53,9 @@ def parse_args(argv=None):
                         "(default: the decision dimension)")
     p.add_argument("--kkt", default="auto", choices=("lu", "sweep", "auto"),
                    help="CascadeConfig.kkt: the fast path's KKT solve (hqp_jax.kkt)")
+    p.add_argument("--null-space", default="auto", choices=("eigh", "gram_schmidt", "auto"),
+                   help="CascadeConfig.null_space: the pinned rows' null spaces "
+                        "(hqp_jax.nullspace)")
     p.add_argument("--native", action="store_true",
                    help="CascadeConfig(native=True): the C++ active-set kernel (CPU only)")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per measurement (best)")
@@ -104,7 +107,7 @@ def main(argv=None) -> int:
                                        warm_active_set=not a.no_warm_active_set,
                                        batch_axis=None if a.no_compact else sim.BATCH_AXIS,
                                        held_capacity=a.held_capacity, kkt=a.kkt,
-                                       native=a.native)
+                                       null_space=a.null_space, native=a.native)
     ref = sim.home_tracking(ctrl, mx)
     act = np.asarray(robot.act_dof)
     gear = np.asarray(robot.gear)
@@ -127,7 +130,7 @@ def main(argv=None) -> int:
         jax=jax.__version__, host=platform.node(), formulation=a.formulation, steps=steps,
         solver=repr(solver), warm_active_set=not a.no_warm_active_set,
         compacted_fallback=not a.no_compact, held_capacity=a.held_capacity,
-        kkt=a.kkt, native=a.native,
+        kkt=a.kkt, null_space=a.null_space, native=a.native,
         dtype="float64" if a.x64 else "float32", repeats=a.repeats, results=[],
     )
     print(f"[bench_gpu] {nd} x {info['device']} ({info['platform']}), jax {jax.__version__}, "

@@ -12,13 +12,15 @@ and timed as the median of ``--repeats`` calls after a warm-up call:
   (``ipm`` = default interior point 50 it. + warm active set, ``ipm-compact`` = the same with
   the interior point only for the envs whose warm active set failed, ``ipm-nowarm``,
   ``ipmN-nowarm`` = N iterations, ``admm``, ``admmN``, ``osf``; a ``-capK`` suffix sets
-  ``CascadeConfig.held_capacity = K``, ``-cap99`` keeps every row, ``-sweep`` sets
-  ``kkt="sweep"``), ``hqp`` variants with an ``hqp:`` prefix; each controls the same states
+  ``CascadeConfig.held_capacity = K``, ``-cap99`` keeps every row, ``-sweep`` / ``-lu`` set
+  ``kkt``, ``-gs`` / ``-eigh`` set ``null_space`` to ``"gram_schmidt"`` / ``"eigh"``; unset,
+  both are ``"auto"``), ``hqp`` variants with an ``hqp:`` prefix; each controls the same states
   twice (a cold step, then timed: the step warm-started from the cold step's state, as in a
   rollout);
-* kernels at the level-QP sizes: ``eigh``, ``cholesky``, ``cho_solve``, ``lu_solve`` of
-  15×15 and 45×45 (the fast path's KKT) matrices, and one level-1 QP (15 vars, 30 rows) by
-  the interior point.
+* kernels at the level-QP sizes: the null space of a level's pins (57 × 15 rows,
+  ``nullspace.null_basis`` by ``eigh`` and by Gram–Schmidt), ``eigh``, ``cholesky``,
+  ``cho_solve``, ``lu_solve`` of 15×15 and 45×45 (the fast path's KKT) matrices, and one
+  level-1 QP (15 vars, 30 rows) by the interior point.
 
 Per component: µs per batched call and ns per env. A step of the controlled rollout costs about
 ``terms + rows + cascade + physics``. ``--json PATH`` writes everything.
@@ -69,7 +71,7 @@ def config_of(variant: str) -> tuple[str, dict]:
     warm = "nowarm" not in flags
     compact = "compact" in flags
     caps = [int(f[3:]) for f in flags if f.startswith("cap") and f[3:].isdigit()]
-    if set(flags) - {"nowarm", "compact", "sweep"} - {f"cap{c}" for c in caps}:
+    if set(flags) - {"nowarm", "compact", "sweep", "lu", "gs", "eigh"} - {f"cap{c}" for c in caps}:
         raise SystemExit(f"unknown variant {variant!r}")
     if base.startswith("ipm"):
         it = int(base[3:]) if base[3:] else None
@@ -82,8 +84,10 @@ def config_of(variant: str) -> tuple[str, dict]:
     kw = dict(qp=solver, warm_active_set=warm, batch_axis=sim.BATCH_AXIS if compact else None)
     if caps:
         kw["held_capacity"] = caps[-1]
-    if "sweep" in flags:
-        kw["kkt"] = "sweep"
+    for flag, key, value in (("sweep", "kkt", "sweep"), ("lu", "kkt", "lu"),
+                             ("gs", "null_space", "gram_schmidt"), ("eigh", "null_space", "eigh")):
+        if flag in flags:
+            kw[key] = value
     return formulation, kw
 
 
@@ -184,6 +188,17 @@ def main(argv=None) -> int:
             out["components"][f"cascade[{variant}]"]["fast_fraction"] = float(jnp.mean(fast))
 
     if not a.no_kernels:
+        # The pins of the regularization level: two frame tasks (12 rows), joint damping (15)
+        # (half of its rows zero here) and 30 bound rows of which ~10 % are frozen.
+        from hqp_jax import nullspace
+
+        Rk = np.asarray(rng.normal(size=(B, 57, 15)))
+        Rk[:, 27:] *= rng.uniform(size=(B, 30, 1)) < 0.1
+        Rk[:, 12:27] *= rng.uniform(size=(B, 15, 1)) < 0.5
+        Rk = jnp.asarray(Rk, dtype)
+        for meth in ("eigh", "gram_schmidt"):
+            timeit(f"null_basis 57x15 ({meth})", jax.vmap(
+                lambda R, m=meth: nullspace.null_basis(R, 15, 1e-11, m)), Rk)
         for n in (15, 45):  # level-QP Hessians, the fast path's KKT matrices (n + m)
             X = jnp.asarray(rng.normal(size=(B, n, n)), dtype)
             S = X @ jnp.swapaxes(X, 1, 2) + n * jnp.eye(n, dtype=dtype)
