@@ -352,7 +352,7 @@ def _layout(config: CascadeConfig, terms: Terms, bounds: Bounds, L: jax.Array,
 
 
 def _null_basis(config: CascadeConfig, R: jax.Array, n_x: int) -> tuple[jax.Array, jax.Array]:
-    return nullspace.null_basis(R, n_x, config.rank_tol, config.null_space)
+    return nullspace.null_basis(R, n_x, config.rank_tol, config.null_space, config.native)
 
 
 class _FastPath(NamedTuple):

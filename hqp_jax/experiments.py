@@ -67,17 +67,20 @@ def _robot():
 
 
 @functools.cache
-def _runner(formulation: str, nullspace: bool, native: bool | None = None):
-    """(ctrl, RealtimeController) compiled once per formulation, hierarchy and choice of the
-    active-set kernel (``native``: see :class:`~hqp_jax.realtime.RealtimeController`)."""
+def _runner(formulation: str, nullspace: bool, native: bool | None = None,
+            null_space: str = "auto"):
+    """(ctrl, RealtimeController) compiled once per formulation, hierarchy, choice of the
+    native kernels (``native``: see :class:`~hqp_jax.realtime.RealtimeController`) and
+    ``CascadeConfig.null_space``."""
     rb = _robot()
     if nullspace:
         yaw = ("left_shoulder_yaw", "right_shoulder_yaw")
         lv = controller.paper_levels(rb, nullspace_joints=yaw)
         levels = (lv[0], lv[1], controller.paper_levels(rb)[1])
-        ctrl = controller.Controller(rb, levels, controller.cascade.CascadeConfig(formulation))
+        ctrl = controller.Controller(rb, levels, controller.cascade.CascadeConfig(
+            formulation, null_space=null_space))
     else:
-        ctrl = controller.paper_controller(rb, formulation)
+        ctrl = controller.paper_controller(rb, formulation, null_space=null_space)
     data = _home_data(rb)
     terms = realtime.dynamics.mujoco_terms(rb, data)
     terms = jax.tree.map(lambda a: jnp.asarray(np.copy(a)), terms)

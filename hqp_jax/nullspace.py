@@ -50,17 +50,18 @@ from hqp_jax import precision
 METHODS = ("auto", "eigh", "gram_schmidt")
 
 
-def resolve(method: str) -> str:
-    """``"auto"`` → ``"gram_schmidt"`` on a GPU backend, ``"eigh"`` otherwise."""
+def resolve(method: str, native: bool = False) -> str:
+    """``"auto"`` → ``"gram_schmidt"`` on a GPU backend or with ``native`` (the C++ kernel
+    on the CPU), ``"eigh"`` otherwise; the others unchanged."""
     if method not in METHODS:
         raise ValueError(f"null-space method must be one of {METHODS}, got {method!r}")
     if method == "auto":
-        return "gram_schmidt" if jax.default_backend() == "gpu" else "eigh"
+        return "gram_schmidt" if native or jax.default_backend() == "gpu" else "eigh"
     return method
 
 
-def null_basis(R: jax.Array, n_x: int, rank_tol: float,
-               method: str = "eigh") -> tuple[jax.Array, jax.Array]:
+def null_basis(R: jax.Array, n_x: int, rank_tol: float, method: str = "eigh",
+               native: bool = False) -> tuple[jax.Array, jax.Array]:
     """Orthonormal null-space basis of the rows ``R`` (r, n_x), fixed shape (n_x, n_x).
 
     Args:
@@ -70,12 +71,16 @@ def null_basis(R: jax.Array, n_x: int, rank_tol: float,
             ``100 ε`` of the dtype (in float32 the numerically-zero ones sit far above the
             float64-sized default).
         method: ``"eigh"`` | ``"gram_schmidt"`` | ``"auto"`` (module docstring).
+        native: on the CPU, run the Gram–Schmidt as the C++ kernel of
+            :func:`hqp_jax.native.gram_schmidt` (and let ``"auto"`` pick it).
 
     Returns:
         Z: (n_x, n_x), first ``d`` columns an orthonormal null-space basis, the rest zero.
         d: () int32, the null-space dimension.
     """
-    method = resolve(method)
+    method = resolve(method, native)
+    if method == "gram_schmidt" and native and jax.default_backend() == "cpu":
+        method = "native"
     if R.shape[0] == 0:
         return jnp.eye(n_x, dtype=R.dtype), jnp.asarray(n_x, jnp.int32)
     # ‖row‖ with a safe derivative at zero rows (the unmasked sqrt has an infinite one there).
@@ -100,7 +105,12 @@ def _primal(Rn, rank_tol, method):
             return (V * inv[None, :]) @ (V.T @ (Rn.T @ v))
 
         return Z, free.astype(Rn.dtype), pinv
-    Z, free, Q, kept = gram_schmidt(Rn, rank_tol)
+    if method == "native":
+        from hqp_jax import native
+
+        Z, free, Q, kept = native.gram_schmidt(Rn, rank_tol)
+    else:
+        Z, free, Q, kept = gram_schmidt(Rn, rank_tol)
 
     def pinv(v):
         B = Rn @ Q.T  # (r, n): the rows in the accepted directions (zero columns elsewhere)

@@ -99,6 +99,9 @@ def parse_args(argv=None):
     p.add_argument("--active-set", choices=("auto", "native", "xla"), default="auto",
                    help="the levels' warm active-set kernel: hqp_jax.native's C++ one, the XLA "
                         "one, or auto (native where it builds: RealtimeController's default)")
+    p.add_argument("--null-space", choices=("auto", "eigh", "gram_schmidt"), default="auto",
+                   help="CascadeConfig.null_space (auto: the native Gram-Schmidt kernel with the "
+                        "native active set, eigh without)")
     p.add_argument("--quiet-box", action="store_true",
                    help="state in the JSON that no other load ran (else: measured loadavg)")
     a = p.parse_args(argv)
@@ -134,7 +137,7 @@ def machine_info(quiet_box: bool) -> dict:
 
 
 def run_method(meth: str, steps: int, ref_every: int, duration: float,
-               native: bool | None = None) -> dict:
+               native: bool | None = None, null_space: str = "auto") -> dict:
     """Warm up, reset, then time ``steps`` consecutive tracking steps of one formulation.
 
     Returns controller / full-step durations (ns), the tracking error and, for rhqp, the stored
@@ -148,7 +151,7 @@ def run_method(meth: str, steps: int, ref_every: int, duration: float,
 
     rb = experiments._robot()
     m = rb.model
-    ctrl, rt = experiments._runner(meth, False, native)
+    ctrl, rt = experiments._runner(meth, False, native, null_space)
     data = experiments._home_data(rb)
     terms0 = jax.tree.map(lambda a: jnp.asarray(np.copy(a)), dynamics.mujoco_terms(rb, data))
     # The experiment of experiments.tracking with the paper's 4 s loop, repeated periodically
@@ -452,12 +455,14 @@ def main(argv=None) -> int:
     report: dict = {"machine": {**machine_info(a.quiet_box), "pinned_cpu": pinned},
                     "args": {"steps": a.steps, "methods": a.methods, "ref_every": a.ref_every,
                              "duration_s": a.duration, "active_set": a.active_set,
+                             "null_space": a.null_space,
                              "ref_solvers": a.ref_solvers, "warmup": WARMUP}}
     results = {}
     for meth in a.methods:
         print(f"[bench_cpu] {meth}: compiling + {a.steps} steps ...", flush=True)
         native = {"auto": None, "native": True, "xla": False}[a.active_set]
-        r = run_method(meth, a.steps, a.ref_every if meth == "rhqp" else 0, a.duration, native)
+        r = run_method(meth, a.steps, a.ref_every if meth == "rhqp" else 0, a.duration, native,
+                       a.null_space)
         results[meth] = r
         report[meth] = {"controller": stats_us(r["t_ctrl"]), "full_step": stats_us(r["t_full"]),
                         "compile_s": float(r["rt"].compile_s),

@@ -79,6 +79,34 @@ def test_gram_schmidt_equals_eigh(dtype, tol):
         np.testing.assert_allclose(proj_rows(np.asarray(Qk)), proj_rows(np.asarray(Qp)), rtol=0,
                                    atol=1e-12)
 
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_native_kernel_spans_the_same_subspaces(dtype):
+    """hqp_jax.native.gram_schmidt (C++, Householder complement) vs the plain-JAX Gram–Schmidt
+    on 24 stacks of 57 rows: the same masks, ZZᵀ and QᵀQ to 1e-12 (float64) / 1e-5 (float32),
+    Z orthonormal to the same tolerance."""
+    from hqp_jax import native
+
+    if not native.available():
+        pytest.skip("no C++ compiler for the native kernels")
+    tol = 1e-12 if dtype == jnp.float64 else 1e-5
+    Rs = jnp.asarray(_stacks(24, r=57), dtype)
+    Rn = Rs / jnp.linalg.norm(Rs, axis=2, keepdims=True).clip(1e-30)
+    thr = 1e-11 if dtype == jnp.float64 else 100 * float(jnp.finfo(dtype).eps)
+    ref = jax.vmap(lambda R: nullspace.gram_schmidt(R, thr))(Rn)
+    nat = jax.jit(jax.vmap(lambda R: native.gram_schmidt(R, thr)))(Rn)
+    assert np.array_equal(np.asarray(ref[1]), np.asarray(nat[1]))
+    assert np.array_equal(np.asarray(ref[3]), np.asarray(nat[3]))
+    cols = lambda A: np.einsum("bij,bkj->bik", A, A)  # noqa: E731
+    rows = lambda A: np.einsum("bji,bjk->bik", A, A)  # noqa: E731
+    Zr, Zn = np.asarray(ref[0], float), np.asarray(nat[0], float)
+    assert np.max(np.abs(cols(Zn) - cols(Zr))) <= tol
+    assert np.max(np.abs(rows(np.asarray(nat[2], float)) - rows(np.asarray(ref[2], float)))) <= tol
+    gram = np.einsum("bji,bjk->bik", Zn, Zn)
+    mask = np.asarray(nat[1], float)
+    assert np.max(np.abs(gram - mask[:, :, None] * np.eye(Rs.shape[2]))) <= tol
+
+
 def test_empty_and_full_rank_rows():
     """No pins → the identity; full-rank pins → d = 0 and Z = 0; zero rows are ignored."""
     n = 6
@@ -118,28 +146,40 @@ def test_projector_derivative_matches_finite_differences(method):
 def test_resolve():
     assert nullspace.resolve("auto") == (
         "gram_schmidt" if jax.default_backend() == "gpu" else "eigh")
+    assert nullspace.resolve("auto", native=True) == "gram_schmidt"
+    assert nullspace.resolve("eigh", native=True) == "eigh"
     with pytest.raises(ValueError, match="null-space method"):
         nullspace.resolve("svd")
 
 
 @pytest.mark.timeout(900)
-@pytest.mark.parametrize("formulation", ["rhqp", "hqp"])
-def test_cascade_torque_is_the_same_with_either_method(formulation):
-    """The cascade's τ with ``null_space="gram_schmidt"`` equals ``"eigh"``'s to 1e-8 relative
-    (‖Δτ‖∞ / max(1, ‖τ‖∞)) on 40 random states with tight bounds (active bounds in most, level
-    1 often infeasible), with the same null-space dimension at every level (measured on 80
-    states: max 4.2e-11 rhqp, 3.0e-10 hqp)."""
+@pytest.mark.parametrize("formulation,native", [("hqp", False), ("rhqp", True), ("hqp", True)])
+def test_cascade_torque_is_the_same_with_either_method(formulation, native):
+    """The cascade's τ with ``null_space="gram_schmidt"`` (plain JAX, or with ``native`` the
+    C++ kernels of the real-time path: active set and null spaces) equals ``"eigh"``'s (with
+    the same active-set kernel) to 1e-8 relative (‖Δτ‖∞ / max(1, ‖τ‖∞)) on 40 random states
+    with tight bounds (active bounds in most, level 1 often infeasible), with the same
+    null-space dimension at every level and the same status (measured on these 40: plain JAX
+    hqp 1.0e-11, native rhqp 4.2e-11, native hqp 1.1e-11; plain-JAX rhqp, covered by the
+    gradient and float32 tests, 4.2e-12)."""
     import test_cascade as tc
 
+    if native:
+        from hqp_jax import native as native_mod
+
+        if not native_mod.available():
+            pytest.skip("no C++ compiler for the native kernels")
     states = tc.random_terms(40, seed=0)
     params = tc.random_params(tc.BASE, states, seed=1)
     out = {}
     for m in ("eigh", "gram_schmidt"):
-        tau, info, _ = tc.batched(tc.config(formulation, null_space=m))(states, params)
+        ctrl = tc.config(formulation, null_space=m, native=native)
+        tau, info, _ = tc.batched(ctrl)(states, params)
         out[m] = (np.asarray(tau), info)
     (te, ie), (tg, ig) = out["eigh"], out["gram_schmidt"]
     rel = np.max(np.abs(te - tg), axis=1) / np.maximum(1.0, np.max(np.abs(te), axis=1))
-    print(f"{formulation}: eigh vs gram_schmidt max {rel.max():.2e}, median {np.median(rel):.2e}")
+    print(f"{formulation} native={native}: eigh vs gram_schmidt max {rel.max():.2e}, "
+          f"median {np.median(rel):.2e}")
     assert rel.max() <= 1e-8
     for a, b in zip(ie.levels, ig.levels, strict=True):
         assert np.array_equal(np.asarray(a.n_free), np.asarray(b.n_free))

@@ -47,9 +47,11 @@ import numpy as np
 
 from hqp_jax import qp as qpmod
 
-__all__ = ["NativeBuildError", "active_set_solve", "available", "build", "solve"]
+__all__ = ["NativeBuildError", "active_set_solve", "available", "build", "gram_schmidt",
+           "solve"]
 
-_SOURCES = tuple(Path(__file__).with_name(f) for f in ("admm.cc", "active_set.cc"))
+_SOURCES = tuple(Path(__file__).with_name(f) for f in ("admm.cc", "active_set.cc",
+                                                        "nullspace.cc"))
 _HEADERS = (Path(__file__).with_name("common.h"),)
 # -mprefer-vector-width=256: on AVX-512 CPUs the 512-bit loops were slower on these short
 # (15–45 element) vectors (dev box: 57 -> 45 µs per 15 x 30 solve); x86 only.
@@ -111,7 +113,9 @@ def build() -> Path:
     so = ctypes.cdll.LoadLibrary(str(lib))
     for name, sym in (("hqp_admm_f64", so.HqpAdmmF64), ("hqp_admm_f32", so.HqpAdmmF32),
                       ("hqp_active_set_f64", so.HqpActiveSetF64),
-                      ("hqp_active_set_f32", so.HqpActiveSetF32)):
+                      ("hqp_active_set_f32", so.HqpActiveSetF32),
+                      ("hqp_null_basis_f64", so.HqpNullBasisF64),
+                      ("hqp_null_basis_f32", so.HqpNullBasisF32)):
         jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(sym), platform="cpu")
     return lib
 
@@ -233,3 +237,24 @@ def active_set_solve(
     x, y, ok = call(P, q, A, l, u, jnp.asarray(lower, jnp.int32), jnp.asarray(upper, jnp.int32),
                     xr, refine=np.int64(refine), delta=np.float64(delta))
     return x, y, ok != 0
+
+
+def gram_schmidt(Rn: jax.Array, rank_tol: float):
+    """:func:`hqp_jax.nullspace.gram_schmidt` as one native CPU kernel (``nullspace.cc``).
+
+    Same argument (``Rn`` (r, n), unit or zero rows) and results ``(Z, free, Q, kept)``; equal
+    pivots may be broken differently, so the spanned subspaces and the masks agree to
+    round-off, the bases need not. Forward only (:mod:`hqp_jax.nullspace` carries the
+    derivative rule); ``vmap`` loops in the kernel.
+    """
+    build()
+    Rn = jnp.asarray(Rn)
+    if Rn.ndim != 2 or not jnp.issubdtype(Rn.dtype, jnp.floating) or 0 in Rn.shape:
+        raise ValueError(f"one non-empty (r, n) float row stack per call (vmap for batches), "
+                         f"got {Rn.shape} {Rn.dtype}")
+    n = Rn.shape[1]
+    f64 = jnp.finfo(Rn.dtype).bits >= 64
+    name = "hqp_null_basis_f64" if f64 else "hqp_null_basis_f32"
+    sq, vec = jax.ShapeDtypeStruct((n, n), Rn.dtype), jax.ShapeDtypeStruct((n,), Rn.dtype)
+    call = jax.ffi.ffi_call(name, (sq, vec, sq, vec), vmap_method="broadcast_all")
+    return call(Rn, rank_tol=np.float64(rank_tol))
