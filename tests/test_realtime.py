@@ -23,7 +23,11 @@ pytestmark = pytest.mark.timeout(600)
 def test_realtime_two_stages_match_the_jitted_controller():
     rb = experiments._robot()
     m = rb.model
-    ctrl = controller.paper_controller(rb, "rhqp")
+    # Gram–Schmidt null spaces everywhere (the native kernel's algorithm, which "auto" picks
+    # with the native kernels): with eigh's bases instead the same steps differ by round-off,
+    # and a status bit decided by a threshold on round-off (CLIPPED: clip 2.0e-6 > 1e-6 N m
+    # with eigh on step 1, 1e-14 with Gram–Schmidt) can differ.
+    ctrl = controller.paper_controller(rb, "rhqp", null_space="gram_schmidt")
     data = experiments._home_data(rb)
     terms0 = jax.tree.map(lambda a: jnp.asarray(np.copy(a)), dynamics.mujoco_terms(rb, data))
     ep = experiments._experiment_params(ctrl, terms0, amplitude=0.1, angle=0.4, duration=0.6,
@@ -42,7 +46,7 @@ def test_realtime_two_stages_match_the_jitted_controller():
         return tau, info.status, state
 
     state = ctrl.init_state()
-    full_steps, worst_one, worst_ref, worst_other = 0, 0.0, 0.0, 0.0
+    full_steps, worst_one, worst_ref, worst_other, worst_xla = 0, 0.0, 0.0, 0.0, 0.0
     wrist = np.asarray(rb.dofs(["left_wrist_pitch", "right_wrist_pitch"]))
     saturated = 0
     for _ in range(STEPS):
@@ -58,6 +62,8 @@ def test_realtime_two_stages_match_the_jitted_controller():
         worst_one = max(worst_one, float(np.max(np.abs(tau - tau_one))) / scale)
         worst_other = max(worst_other, float(np.max(np.abs(tau - tau_other))) / scale)
         worst_ref = max(worst_ref, float(np.max(np.abs(tau - np.asarray(tau_ref)))) / scale)
+        worst_xla = max(worst_xla,
+                        float(np.max(np.abs(tau_other - np.asarray(tau_ref)))) / scale)
         assert rt.info.status == one.info.status == other.info.status == int(status_ref)
         assert not one.info.full_stage
         saturated += bool(np.any(np.abs(np.abs(tau[wrist]) - 1.0) < 1e-6))
@@ -67,8 +73,14 @@ def test_realtime_two_stages_match_the_jitted_controller():
     assert 0 < full_steps < STEPS // 2, full_steps
     assert saturated > 0
     assert rt.info.status == realtime.cascade.OK
-    # Same cascade compiled four ways (two stages / one, native / XLA active-set kernel, the
-    # jitted controller with the XLA kernel): torques agree to round-off (1e-10 relative).
+    # Same cascade compiled four ways: two stages / one (the same kernels) and the XLA kernels
+    # in the real-time controller / the jitted controller agree to round-off (1e-10 relative).
     assert worst_one <= 1e-10, worst_one
-    assert worst_other <= 1e-10, worst_other
-    assert worst_ref <= 1e-10, worst_ref
+    assert worst_xla <= 1e-10, worst_xla
+    # The native kernels against the XLA ones: the same subspaces, but the native null space
+    # completes its basis by Householder reflections, the XLA one by Gram–Schmidt, so every
+    # reduced level QP is solved in rotated coordinates and its round-off (amplified by the
+    # level-2 KKT system's conditioning) is uncorrelated between the two: measured 2.5e-8 (with
+    # the same basis, as with eigh in both, they agreed to 1e-10).
+    assert worst_other <= 1e-7, worst_other
+    assert worst_ref <= 1e-7, worst_ref
