@@ -113,7 +113,8 @@ class CascadeConfig:
             level's non-unique directions the regularization's 1e-10 pull amplifies round-off
             to ~1e-7 relative, an equally optimal point) instead of the ~70 XLA:CPU kernels of
             :func:`hqp_jax.qp.active_set_solve`. The real-time controller's default where the
-            kernel builds. Not for GPUs (no kernel there).
+            kernel builds. Not for GPUs (no kernel there). With ``null_space="auto"`` it
+            also computes the null spaces in C++ (:func:`hqp_jax.native.gram_schmidt`).
         held_capacity: most bound rows the fast path's KKT system holds (static):
             :func:`hqp_jax.qp.active_set_solve` gathers the held rows into this many slots,
             so its factorization has size ``n_x + held_capacity`` instead of ``n_x + rows``
@@ -127,8 +128,9 @@ class CascadeConfig:
             elsewhere; on an H100 at 16 384 envs the cascade's 503 → 383 ns per env per step).
         null_space: how the pinned rows' null space is computed (:mod:`hqp_jax.nullspace`):
             ``"eigh"`` (the Gram matrix's eigenvectors), ``"gram_schmidt"`` (row-pivoted,
-            rank-revealing; one Pallas kernel per level on a GPU) or ``"auto"`` (default:
-            Gram–Schmidt on a GPU, eigh elsewhere).
+            rank-revealing; one Pallas kernel per level on a GPU, one C++ kernel with
+            ``native``) or ``"auto"`` (default: Gram–Schmidt on a GPU or with ``native``, eigh
+            elsewhere).
         rank_tol: threshold on the squared singular values of the row-normalized pinned rows
             (eigh: eigenvalues of their Gram matrix relative to max(1, the largest);
             Gram–Schmidt: the pivot residuals²) below which a direction counts as free.

@@ -21,12 +21,17 @@ Two methods, the same subspace to round-off where the rank is clear:
   columns), so its ``n − k`` columns are well conditioned: at step t the largest residual² is
   ≥ (n − k − t)/n. Written with masks only (no dynamic indexing), so the same code lowers to
   one Pallas (Triton) kernel per batch on a GPU, one env per program; elsewhere it runs as plain
-  JAX (the kernel's reference in the CPU tests, interpret mode).
+  JAX (the kernel's reference in the CPU tests, interpret mode). With ``native`` on the CPU
+  it is one C++ kernel (:func:`hqp_jax.native.gram_schmidt`: the same row phase, the
+  complement completed by Householder reflections of the accepted directions): 4–7 µs per
+  15-wide basis of 12–27 rows vs eigh's 18 µs inside a compiled loop (Xeon dev box).
 
 The thresholds differ slightly in meaning: a pivoted residual brackets the next singular value
 within modest factors, so near a rank change the two methods may decide differently (both are
 valid bases of a subspace of that rank; the cascade's result is the same where the rank is
-clear). ``method="auto"`` picks ``"gram_schmidt"`` on a GPU and ``"eigh"`` elsewhere.
+clear). ``method="auto"`` picks ``"gram_schmidt"`` on a GPU and with the native CPU kernels
+(the real-time path), ``"eigh"`` elsewhere (in plain XLA:CPU the 2n unrolled steps cost more
+than one LAPACK call).
 
 Derivative (custom JVP, both methods): a basis of a subspace is defined only up to a rotation
 within it, and everything downstream (``x = x₀ + Z z``) is invariant to that rotation, so any

@@ -29,7 +29,11 @@ the median, ``RealtimeController(..., two_stage=False)`` compiles the full casca
 The levels' warm active-set step runs in the C++ kernel of
 :func:`hqp_jax.native.active_set_solve` where it builds (``native=None``, the default;
 ``rt.native`` says which ran): one kernel per level instead of ~70 XLA:CPU kernels, rHQP p50
-266 → 210 µs on the dev CPU, the same certificates and torques to 1e-10.
+266 → 210 µs on the (EPYC) dev CPU, the same certificates and torques to 1e-10. With it the
+null spaces between levels are the C++ Gram–Schmidt of :func:`hqp_jax.native.gram_schmidt`
+instead of two ``eigh`` (``CascadeConfig.null_space="auto"``): rHQP p50 331 → 244 µs, HQP
+559 → 367 µs (Xeon dev box, same session; ``scripts/bench_cpu.py --null-space eigh`` is the
+baseline).
 
 ``params_fn(params, t) -> Params`` (optional) evaluates time-varying references (e.g. the
 tracking splines of :mod:`hqp_jax.scenarios`) *inside* the compiled function, so the per-step
@@ -112,8 +116,9 @@ class RealtimeController:
             interior point with the warm active set.
         native: solve the levels' warm active-set candidates with the C++ kernel of
             :func:`hqp_jax.native.active_set_solve` (``CascadeConfig(native=True)`` for both
-            stages). ``None`` (default): where the kernel builds on this machine and the config
-            uses the warm active set; ``rt.native`` says which was chosen.
+            stages; with ``null_space="auto"`` the null spaces too). ``None`` (default): where
+            the kernels build on this machine and the config uses the warm active set;
+            ``rt.native`` says which was chosen.
     """
 
     def __init__(

@@ -5,7 +5,9 @@ passes, 50 iterations, 3 polish rounds, residuals) at 0.25–1 µs each: its lat
 launches, not arithmetic. :func:`solve` runs the **same algorithm** (the same canonical form,
 settings, iterations, polish, residuals, infeasibility certificates and status codes; see
 :mod:`hqp_jax.qp`'s module docstring for the math) as one C++ kernel, ``admm.cc`` beside this file:
-one launch per call, batches looped inside it.
+one launch per call, batches looped inside it. Beside it, two kernels of the cascade's
+real-time path: :func:`active_set_solve` (``active_set.cc``, the levels' warm active-set step)
+and :func:`gram_schmidt` (``nullspace.cc``, the null spaces between levels).
 
 * Same answers: the arithmetic is the same sequence of operations except that an iteration
   applies ``K⁻¹`` and ``A~`` as three mat-vecs where :func:`hqp_jax.qp.setup` folds them into one
