@@ -68,3 +68,18 @@ def test_resolve():
     assert kkt.resolve("auto") == ("sweep" if jax.default_backend() == "gpu" else "lu")
     with pytest.raises(ValueError, match="KKT method"):
         kkt.resolve("cholesky")
+
+
+@pytest.mark.timeout(120)
+def test_sweep_kernel_lowers_to_triton():
+    """The sweep kernel lowers for CUDA on this CPU-only machine (``jax.export`` runs the
+    Pallas → Triton lowering; only the GPU compile of its IR needs the device), at the fast
+    path's size (n + held capacity = 30, block 32)."""
+    from jax import export
+
+    K = jnp.zeros((4, 30, 30), jnp.float32)
+    v = jnp.zeros((4, 30), jnp.float32)
+    fn = jax.jit(jax.vmap(lambda K, d, r, p: kkt.sweep_pallas(K, d, r, p, 2)))
+    exp = export.export(fn, platforms=["cuda"], disabled_checks=[
+        export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")])(K, v, v, v)
+    assert exp.mlir_module().count("xla.gpu.triton") == 1

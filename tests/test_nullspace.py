@@ -143,6 +143,22 @@ def test_projector_derivative_matches_finite_differences(method):
         assert err <= 1e-6 * float(jnp.max(jnp.abs(fd))), err
 
 
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("rows,n", [(87, 15), (57, 30)])
+def test_pallas_kernel_lowers_to_triton(rows, n):
+    """The kernel lowers for CUDA on this CPU-only machine (``jax.export``: the Pallas → Triton
+    lowering runs here; only the GPU compile of its IR needs the device) at the cascade's
+    sizes: the rhqp regularization level's pins (87 × 15, block 128 × 16) and hqp's (57 × 30,
+    block 64 × 32)."""
+    from jax import export
+
+    R = jnp.zeros((4, rows, n), jnp.float32)
+    fn = jax.jit(jax.vmap(lambda R: nullspace.gram_schmidt_pallas(R, 1e-5)))
+    exp = export.export(fn, platforms=["cuda"], disabled_checks=[
+        export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")])(R)
+    assert exp.mlir_module().count("xla.gpu.triton") == 1
+
+
 def test_resolve():
     assert nullspace.resolve("auto") == (
         "gram_schmidt" if jax.default_backend() == "gpu" else "eigh")
