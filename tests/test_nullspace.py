@@ -122,14 +122,22 @@ def test_empty_and_full_rank_rows():
 
 
 @pytest.mark.timeout(300)
-@pytest.mark.parametrize("method", ["eigh", "gram_schmidt"])
+@pytest.mark.parametrize("method", ["eigh", "gram_schmidt", "native"])
 def test_projector_derivative_matches_finite_differences(method):
     """d(ZZᵀ)/dR along a rank-preserving direction (the dependent rows move with the ones they
     depend on) vs central differences (step 1e-6): 1e-6 relative to the largest entry, on 5
-    stacks of rank 9 in 15 columns."""
+    stacks of rank 9 in 15 columns (``native``: the Gram–Schmidt's C++ kernel as primal)."""
+    native = method == "native"
+    if native:
+        from hqp_jax import native as native_mod
+
+        if not native_mod.available():
+            pytest.skip("no C++ compiler for the native kernels")
+        method = "gram_schmidt"
     rng = np.random.default_rng(3)
     n = 15
-    proj = jax.jit(lambda R: (lambda Z: Z @ Z.T)(nullspace.null_basis(R, n, 1e-11, method)[0]))
+    proj = jax.jit(lambda R: (lambda Z: Z @ Z.T)(
+        nullspace.null_basis(R, n, 1e-11, method, native)[0]))
     for _ in range(5):
         B = rng.normal(size=(9, n))
         W = rng.normal(size=(4, 9))
