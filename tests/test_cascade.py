@@ -331,7 +331,11 @@ def test_one_and_three_levels_with_mixed_tasks():
 
 
 @pytest.mark.timeout(300)
-@pytest.mark.parametrize("null_space", ["eigh", "gram_schmidt"])
+@pytest.mark.parametrize("null_space", [
+    "eigh",
+    # slow (out of CI): tests/test_nullspace.py checks the Gram–Schmidt's derivative rule
+    # against finite differences directly, in ~1 s instead of ~25.
+    pytest.param("gram_schmidt", marks=pytest.mark.slow)])
 def test_grad_through_cascade_matches_finite_difference(null_space):
     """d(Σ τ²)/d kp through the cascade vs central differences: 1e-4 rel, with either
     null-space method (each with its own derivative rule, hqp_jax.nullspace)."""

@@ -44,17 +44,17 @@ def _check(R, Z, d, tol):
 
 
 @pytest.mark.timeout(300)
+@pytest.mark.parametrize("n", [15, 30])
 @pytest.mark.parametrize("dtype,tol", [(jnp.float64, 1e-12), (jnp.float32, 1e-4)])
-def test_gram_schmidt_equals_eigh(dtype, tol):
-    """On 24 stacks: both methods find the true rank, orthonormal columns in the rows' null
-    space and the same projector ZZᵀ, each to ``tol`` (1e-12 float64, 1e-4 float32; measured
-    eigh / Gram–Schmidt: orthonormality 2.3e-15 / 5.6e-16 and 1.1e-6 / 2.4e-7, ‖R̂Z‖ 2.3e-15 /
-    2.8e-16 and 9.9e-7 / 1.2e-7, projectors 1.7e-14 and 4.5e-6 apart); the Pallas kernel
-    (interpret mode) spans the plain-JAX Gram–Schmidt's subspaces (ZZᵀ and QᵀQ) to 1e-12 with
-    the same masks (float64)."""
-    Rs = _stacks(24)
+def test_gram_schmidt_equals_eigh(dtype, tol, n):
+    """On 24 stacks n wide (rhqp's 15, hqp's 30): both methods find the true rank,
+    orthonormal columns in the rows' null space and the same projector ZZᵀ, each to ``tol``
+    (1e-12 float64, 1e-4 float32). Measured at n = 15, eigh / Gram–Schmidt: orthonormality
+    2.3e-15 / 5.6e-16 and 1.1e-6 / 2.4e-7, ‖R̂Z‖ 2.3e-15 / 2.8e-16 and 9.9e-7 / 1.2e-7,
+    projectors 1.7e-14 and 4.5e-6 apart. The Pallas kernel (interpret mode) spans the
+    plain-JAX Gram–Schmidt's subspaces (ZZᵀ and QᵀQ) to 1e-12 with the same masks (float64)."""
+    Rs = _stacks(24, n=n, r=3 * n)
     R = jnp.asarray(Rs, dtype)
-    n = Rs.shape[2]
     basis = jax.jit(jax.vmap(lambda R, m: nullspace.null_basis(R, n, 1e-11, m),
                              in_axes=(0, None)), static_argnums=1)
     Ze, de = basis(R, "eigh")
@@ -176,15 +176,15 @@ def test_resolve():
 
 
 @pytest.mark.timeout(900)
-@pytest.mark.parametrize("formulation,native", [("hqp", False), ("rhqp", True), ("hqp", True)])
+@pytest.mark.parametrize("formulation,native", [("rhqp", True), ("hqp", True)])
 def test_cascade_torque_is_the_same_with_either_method(formulation, native):
     """The cascade's τ with ``null_space="gram_schmidt"`` (plain JAX, or with ``native`` the
     C++ kernels of the real-time path: active set and null spaces) equals ``"eigh"``'s (with
     the same active-set kernel) to 1e-8 relative (‖Δτ‖∞ / max(1, ‖τ‖∞)) on 40 random states
     with tight bounds (active bounds in most, level 1 often infeasible), with the same
-    null-space dimension at every level and the same status (measured on these 40: plain JAX
-    hqp 1.0e-11, native rhqp 4.2e-11, native hqp 1.1e-11; plain-JAX rhqp, covered by the
-    gradient and float32 tests, 4.2e-12)."""
+    null-space dimension at every level and the same status (measured on these 40: native
+    rhqp 4.2e-11, native hqp 1.1e-11; plain JAX, out of CI for time and covered by the float32
+    test and the 15- and 30-wide stacks above, rhqp 4.2e-12, hqp 1.0e-11)."""
     import test_cascade as tc
 
     if native:
