@@ -29,11 +29,15 @@ Two methods, the same subspace to round-off where the rank is clear:
 The thresholds differ slightly in meaning: a pivoted residual brackets the next singular value
 within modest factors, so near a rank change the two methods may decide differently (both are
 valid bases of a subspace of that rank; the cascade's result is the same where the rank is
-clear). ``method="auto"`` picks ``"gram_schmidt"`` with the native CPU kernels (the real-time
-path) and ``"eigh"`` elsewhere: in plain XLA:CPU the 2n loop steps cost more than one LAPACK
-call, and on a GPU the Pallas kernel has not been measured yet (no device could be started in
-the session that wrote it; it lowers to Triton, ``tests/test_nullspace.py``), so the GPU
-default stays the measured ``eigh`` until it is — ``null_space="gram_schmidt"`` opts in.
+clear). ``method="auto"`` picks ``"gram_schmidt"`` on a GPU and with the native CPU kernels (the
+real-time path), ``"eigh"`` elsewhere (in plain XLA:CPU the 2n loop steps cost more than one
+LAPACK call).
+
+Measured on one NVIDIA H100 (float32, batch 16 384, ``python scripts/profile_step.py --batch
+16384 --repeats 3 --variants ipm-compact-eigh,ipm-compact-gs``, 2026-12-14): one 57 × 15 basis
+74 ns per env with ``eigh``, 37 ns with the Pallas kernel; the certified cascade 408 → 348 ns
+per env per step (fast path certified on all 16 384 states either way); a 100-step controlled
+rollout 1.45 → 1.58 × 10⁶ env-steps/s (``scripts/bench_gpu.py --null-space``, same machine).
 
 Derivative (custom JVP, both methods): a basis of a subspace is defined only up to a rotation
 within it, and everything downstream (``x = x₀ + Z z``) is invariant to that rotation, so any
@@ -58,12 +62,12 @@ METHODS = ("auto", "eigh", "gram_schmidt")
 
 
 def resolve(method: str, native: bool = False) -> str:
-    """``"auto"`` → ``"gram_schmidt"`` with ``native`` (the C++ kernel on the CPU),
-    ``"eigh"`` otherwise; the others unchanged."""
+    """``"auto"`` → ``"gram_schmidt"`` on a GPU backend or with ``native`` (the C++ kernel
+    on the CPU), ``"eigh"`` otherwise; the others unchanged."""
     if method not in METHODS:
         raise ValueError(f"null-space method must be one of {METHODS}, got {method!r}")
     if method == "auto":
-        return "gram_schmidt" if native else "eigh"
+        return "gram_schmidt" if native or jax.default_backend() == "gpu" else "eigh"
     return method
 
 
@@ -208,8 +212,8 @@ def _gram_schmidt(Rn: jax.Array, n: int, rank_tol: float):
         E = E - jnp.sum(E * v[None, :], axis=1)[:, None] * v[None, :]
         return E, Z
 
-    # Loops, not unrolled: a fraction of the CPU compile time (on a GPU neither form is
-    # measured yet).
+    # Loops, not unrolled: a fraction of the CPU compile time (the unrolled form was not
+    # timed on a GPU).
     _, E, Q, k = jax.lax.fori_loop(0, n, row_step, (Rn, E, Q, k))
     _, Z = jax.lax.fori_loop(0, n, complement_step, (E, jnp.zeros((N, N), dt)))
     free = (idx < n - k).astype(dt)

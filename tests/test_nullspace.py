@@ -168,7 +168,8 @@ def test_pallas_kernel_lowers_to_triton(rows, n):
 
 
 def test_resolve():
-    assert nullspace.resolve("auto") == "eigh"
+    assert nullspace.resolve("auto") == (
+        "gram_schmidt" if jax.default_backend() == "gpu" else "eigh")
     assert nullspace.resolve("auto", native=True) == "gram_schmidt"
     assert nullspace.resolve("eigh", native=True) == "eigh"
     with pytest.raises(ValueError, match="null-space method"):
