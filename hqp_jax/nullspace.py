@@ -9,7 +9,8 @@ with ``d`` decided by a threshold on squared singular values (``rank_tol``).
 Two methods, the same subspace to round-off where the rank is clear:
 
 * ``"eigh"`` — diagonalize the Gram matrix ``G = R̂ᵀR̂`` and keep the eigenvectors with
-  ``λ ≤ rank_tol · max(1, λ_max)``. One LAPACK ``syevd`` on the CPU (~15 µs at 15 × 15); on a
+  ``λ ≤ rank_tol · max(1, λ_max)``. One LAPACK ``syevd`` on the CPU (~15 µs at 15 × 15 in an
+  XLA profile of the real-time step; 18 µs with the row normalization in a compiled loop); on a
   GPU a batched Jacobi ``eigh`` that cost 82 ns per env on an H100 at batch 16 384, twice per
   control step — the largest part of the batched cascade after the KKT solves.
 * ``"gram_schmidt"`` — a rank-revealing, row-pivoted Gram–Schmidt: ``n`` steps, each taking the
@@ -71,6 +72,7 @@ def resolve(method: str, native: bool = False) -> str:
     return method
 
 
+@precision.highest
 def null_basis(R: jax.Array, n_x: int, rank_tol: float, method: str = "eigh",
                native: bool = False) -> tuple[jax.Array, jax.Array]:
     """Orthonormal null-space basis of the rows ``R`` (r, n_x), fixed shape (n_x, n_x).

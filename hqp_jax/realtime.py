@@ -33,7 +33,11 @@ The levels' warm active-set step runs in the C++ kernel of
 null spaces between levels are the C++ Gram–Schmidt of :func:`hqp_jax.native.gram_schmidt`
 instead of two ``eigh`` (``CascadeConfig.null_space="auto"``): rHQP p50 331 → 244 µs, HQP
 559 → 367 µs (Xeon dev box, same session; ``scripts/bench_cpu.py --null-space eigh`` is the
-baseline).
+baseline). Its bases differ from those of ``eigh`` (or of the XLA Gram–Schmidt) by a rotation
+within the same subspaces, so the torques agree with ``jax.jit(ctrl.control)``'s to the
+reduced QPs' round-off, not bit for bit (2.5e-8 relative in ``tests/test_realtime.py``'s loop),
+and a status bit decided by a threshold on round-off (``CLIPPED``, a clip > 1e-6 N m) can
+differ between them on a step.
 
 ``params_fn(params, t) -> Params`` (optional) evaluates time-varying references (e.g. the
 tracking splines of :mod:`hqp_jax.scenarios`) *inside* the compiled function, so the per-step

@@ -105,6 +105,18 @@ def test_native_kernel_spans_the_same_subspaces(dtype):
     gram = np.einsum("bji,bjk->bik", Zn, Zn)
     mask = np.asarray(nat[1], float)
     assert np.max(np.abs(gram - mask[:, :, None] * np.eye(Rs.shape[2]))) <= tol
+    # One workspace serves calls with fewer and then more rows (as the cascade's levels make):
+    # 57, 12 and 80 rows in one program, each as a fresh plain-JAX call finds it.
+    more = jnp.concatenate([Rn, Rn[:, :23]], axis=1)
+
+    def three(R57, R12, R80):
+        return [native.gram_schmidt(R, thr) for R in (R57, R12, R80)]
+
+    outs = jax.jit(jax.vmap(three))(Rn, Rn[:, :12], more)
+    for R, (Z, free, _, _) in zip((Rn, Rn[:, :12], more), outs, strict=True):
+        Zp, fp, _, _ = jax.vmap(lambda R: nullspace.gram_schmidt(R, thr))(R)
+        assert np.array_equal(np.asarray(free), np.asarray(fp))
+        assert np.max(np.abs(cols(np.asarray(Z, float)) - cols(np.asarray(Zp, float)))) <= tol
 
 
 def test_empty_and_full_rank_rows():
@@ -184,8 +196,10 @@ def test_cascade_torque_is_the_same_with_either_method(formulation, native):
     the same active-set kernel) to 1e-8 relative (‖Δτ‖∞ / max(1, ‖τ‖∞)) on 40 random states
     with tight bounds (active bounds in most, level 1 often infeasible), with the same
     null-space dimension at every level and the same status (measured on these 40: native
-    rhqp 4.2e-11, native hqp 1.1e-11; plain JAX, out of CI for time and covered by the float32
-    test and the 15- and 30-wide stacks above, rhqp 4.2e-12, hqp 1.0e-11)."""
+    rhqp 4.2e-11, native hqp 1.1e-11). The plain-JAX Gram–Schmidt in the cascade is not in
+    this parametrization (CI time): in CI the float32 test and the 15- and 30-wide stacks above
+    cover it, out of CI the slow cascade gradient test (on these states it measured rhqp
+    4.2e-12, hqp 1.0e-11)."""
     import test_cascade as tc
 
     if native:

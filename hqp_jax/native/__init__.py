@@ -251,12 +251,11 @@ def gram_schmidt(Rn: jax.Array, rank_tol: float):
     """
     build()
     Rn = jnp.asarray(Rn)
-    if Rn.ndim != 2 or not jnp.issubdtype(Rn.dtype, jnp.floating) or 0 in Rn.shape:
-        raise ValueError(f"one non-empty (r, n) float row stack per call (vmap for batches), "
-                         f"got {Rn.shape} {Rn.dtype}")
+    if Rn.ndim != 2 or Rn.dtype not in (jnp.float32, jnp.float64) or 0 in Rn.shape:
+        raise ValueError(f"one non-empty (r, n) float32/float64 row stack per call (vmap for "
+                         f"batches), got {Rn.shape} {Rn.dtype}")
     n = Rn.shape[1]
-    f64 = jnp.finfo(Rn.dtype).bits >= 64
-    name = "hqp_null_basis_f64" if f64 else "hqp_null_basis_f32"
+    name = "hqp_null_basis_f64" if Rn.dtype == jnp.float64 else "hqp_null_basis_f32"
     sq, vec = jax.ShapeDtypeStruct((n, n), Rn.dtype), jax.ShapeDtypeStruct((n,), Rn.dtype)
     call = jax.ffi.ffi_call(name, (sq, vec, sq, vec), vmap_method="broadcast_all")
     return call(Rn, rank_tol=np.float64(rank_tol))

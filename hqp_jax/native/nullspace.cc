@@ -12,16 +12,18 @@
 //   (orthogonal to working precision, ~4 n k (n - k) flops instead of the pivoted
 //   Gram-Schmidt's ~3 n^2 (n - k) that cost ~4 us of a ~4.5 us call on the dev CPU).
 //
-// Differences in the arithmetic, not in the result: zero rows are dropped up front, a row is
-// dropped once its residual is at or below the threshold (it can never be a pivot again), each
-// row's new residual norm is summed in the pass that updates it, and the complement is built
-// by Householder reflections (above) rather than a second Gram-Schmidt. Equal pivots may be broken
-// differently from the JAX version (its reductions run in another order): the spanned
-// subspaces and the masks are the same to round-off, the bases may differ.
+// Differences from the JAX version (the same subspaces and masks, another basis): zero rows
+// are dropped up front, a row is dropped once its residual is at or below the threshold (it
+// can never be a pivot again), each row's new residual norm is summed in the pass that updates
+// it, and the complement is built by Householder reflections (above) rather than a second
+// Gram-Schmidt, so the null-space basis differs by a rotation within the subspace (the
+// cascade's result does not, beyond the round-off of its reduced QPs). Equal pivots may be
+// broken differently too (the reductions run in another order).
 //
 // Buffers: Rn (..., r, n) unit or zero rows; results Z (..., n, n) (first n - k columns the
 // null-space basis, the rest zero), free (..., n) 0/1, Q (..., n, n) (first k rows the
 // row-space directions), kept (..., n) 0/1.
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -41,8 +43,13 @@ using hqp_native::dot4;
 template <typename T>
 class NullBasis {
  public:
-  NullBasis(int r, int n) : r_(r), n_(n), R_(r * n), E_(n * n), H_(n * n), nrm_(r), v_(n), c_(n) {}
-  bool matches(int r, int n) const { return r == r_ && n == n_; }
+  // Workspace for up to r_cap rows of width n: the cascade calls the kernel with a growing
+  // number of pinned rows level by level, and one workspace serves them all (no allocation in
+  // the real-time loop's steady state).
+  NullBasis(int r_cap, int n)
+      : r_cap_(r_cap), n_(n), R_(r_cap * n), E_(n * n), H_(n * n), nrm_(r_cap), v_(n), c_(n) {}
+  bool fits(int r, int n) const { return r <= r_cap_ && n == n_; }
+  int capacity() const { return r_cap_; }
 
   // v <- v - sum_s B_s (B_s . v) over the `count` rows of B (classical Gram-Schmidt).
   void orth_rows(const T* B, int count, T* v) {
@@ -70,10 +77,10 @@ class NullBasis {
     }
   }
 
-  void solve(const T* Rn, T rank_tol, T* Z, T* free, T* Q, T* kept) {
+  void solve(const T* Rn, int r, T rank_tol, T* Z, T* free, T* Q, T* kept) {
     const int n = n_;
     int rows = 0;  // the non-zero rows, packed
-    for (int i = 0; i < r_; ++i) {
+    for (int i = 0; i < r; ++i) {
       const T* src = Rn + i * n;
       const T s = dot4(src, src, n);
       if (s > 0) {
@@ -106,8 +113,9 @@ class NullBasis {
         nrm_[i] = nrm_[rows];
       }
     }
-    // The complement: a Householder QR of Q^T (n x k), Q^T = H_0 ... H_{k-1} [I_k; 0]; the
-    // last n - k columns of H_0 ... H_{k-1} are orthonormal and orthogonal to every q_t.
+    // The complement: a Householder QR of Q^T (n x k), Q^T = H_0 ... H_{k-1} [D; 0] (D
+    // diagonal, +-1); the last n - k columns of H_0 ... H_{k-1} are orthonormal and orthogonal
+    // to every q_t.
     T* W = E_.data();  // Q^T, row-major (n x k): W[i * k + t] = Q[t * n + i]
     T* V = H_.data();  // reflector t in V[t * n + t .. t * n + n - 1], unit length
     for (int i = 0; i < n; ++i)
@@ -148,7 +156,7 @@ class NullBasis {
   }
 
  private:
-  int r_, n_;
+  int r_cap_, n_;
   std::vector<T> R_, E_, H_, nrm_, v_, c_;
 };
 
@@ -161,13 +169,17 @@ ffi::Error NullBasisImpl(ffi::Buffer<DT> Rn, ffi::ResultBuffer<DT> Z, ffi::Resul
   const int64_t n = dims[dims.size() - 1], r = dims[dims.size() - 2];
   if (n <= 0 || r <= 0) return ffi::Error::InvalidArgument("hqp_null_basis: empty Rn");
   const int64_t batch = Rn.element_count() / (r * n);
-  if (Z->element_count() != batch * n * n || free->element_count() != batch * n)
+  if (Z->element_count() != batch * n * n || free->element_count() != batch * n ||
+      Q->element_count() != batch * n * n || kept->element_count() != batch * n)
     return ffi::Error::InvalidArgument("hqp_null_basis: inconsistent buffer sizes");
   thread_local std::unique_ptr<NullBasis<T>> cache;
-  if (!cache || !cache->matches(static_cast<int>(r), static_cast<int>(n)))
-    cache = std::make_unique<NullBasis<T>>(static_cast<int>(r), static_cast<int>(n));
+  if (!cache || !cache->fits(static_cast<int>(r), static_cast<int>(n))) {
+    const int cap = cache && cache->fits(0, static_cast<int>(n)) ? cache->capacity() : 0;
+    cache = std::make_unique<NullBasis<T>>(std::max(cap, static_cast<int>(r)),
+                                           static_cast<int>(n));
+  }
   for (int64_t b = 0; b < batch; ++b)
-    cache->solve(Rn.typed_data() + b * r * n, static_cast<T>(rank_tol),
+    cache->solve(Rn.typed_data() + b * r * n, static_cast<int>(r), static_cast<T>(rank_tol),
                  Z->typed_data() + b * n * n, free->typed_data() + b * n,
                  Q->typed_data() + b * n * n, kept->typed_data() + b * n);
   return ffi::Error::Success();
