@@ -32,6 +32,16 @@ def _stacks(count, n=15, r=40, seed=0):
     return np.stack(out)
 
 
+def _cols(A):
+    """Projectors onto the column spans of a batch (b, n, k): A Aᵀ."""
+    return np.einsum("bij,bkj->bik", A, A)
+
+
+def _rows(A):
+    """Projectors onto the row spans of a batch (b, k, n): Aᵀ A."""
+    return np.einsum("bji,bjk->bik", A, A)
+
+
 def _check(R, Z, d, tol):
     n = R.shape[1]
     true_rank = np.linalg.matrix_rank(R)
@@ -73,10 +83,9 @@ def test_gram_schmidt_equals_eigh(dtype, tol, n):
         (Zp, fp, Qp, kp), (Zk, fk, Qk, kk) = plain, kern
         assert np.array_equal(np.asarray(fp), np.asarray(fk))
         assert np.array_equal(np.asarray(kp), np.asarray(kk))
-        proj = lambda A: np.einsum("bij,bkj->bik", A, A)  # noqa: E731
-        np.testing.assert_allclose(proj(np.asarray(Zk)), proj(np.asarray(Zp)), rtol=0, atol=1e-12)
-        proj_rows = lambda A: np.einsum("bji,bjk->bik", A, A)  # noqa: E731
-        np.testing.assert_allclose(proj_rows(np.asarray(Qk)), proj_rows(np.asarray(Qp)), rtol=0,
+        np.testing.assert_allclose(_cols(np.asarray(Zk)), _cols(np.asarray(Zp)), rtol=0,
+                                   atol=1e-12)
+        np.testing.assert_allclose(_rows(np.asarray(Qk)), _rows(np.asarray(Qp)), rtol=0,
                                    atol=1e-12)
 
 @pytest.mark.timeout(300)
@@ -97,12 +106,11 @@ def test_native_kernel_spans_the_same_subspaces(dtype):
     nat = jax.jit(jax.vmap(lambda R: native.gram_schmidt(R, thr)))(Rn)
     assert np.array_equal(np.asarray(ref[1]), np.asarray(nat[1]))
     assert np.array_equal(np.asarray(ref[3]), np.asarray(nat[3]))
-    cols = lambda A: np.einsum("bij,bkj->bik", A, A)  # noqa: E731
-    rows = lambda A: np.einsum("bji,bjk->bik", A, A)  # noqa: E731
     Zr, Zn = np.asarray(ref[0], float), np.asarray(nat[0], float)
-    assert np.max(np.abs(cols(Zn) - cols(Zr))) <= tol
-    assert np.max(np.abs(rows(np.asarray(nat[2], float)) - rows(np.asarray(ref[2], float)))) <= tol
-    gram = np.einsum("bji,bjk->bik", Zn, Zn)
+    assert np.max(np.abs(_cols(Zn) - _cols(Zr))) <= tol
+    Qr, Qn = np.asarray(ref[2], float), np.asarray(nat[2], float)
+    assert np.max(np.abs(_rows(Qn) - _rows(Qr))) <= tol
+    gram = _rows(Zn)
     mask = np.asarray(nat[1], float)
     assert np.max(np.abs(gram - mask[:, :, None] * np.eye(Rs.shape[2]))) <= tol
     # One workspace serves calls with fewer and then more rows (as the cascade's levels make):
@@ -116,7 +124,7 @@ def test_native_kernel_spans_the_same_subspaces(dtype):
     for R, (Z, free, _, _) in zip((Rn, Rn[:, :12], more), outs, strict=True):
         Zp, fp, _, _ = jax.vmap(lambda R: nullspace.gram_schmidt(R, thr))(R)
         assert np.array_equal(np.asarray(free), np.asarray(fp))
-        assert np.max(np.abs(cols(np.asarray(Z, float)) - cols(np.asarray(Zp, float)))) <= tol
+        assert np.max(np.abs(_cols(np.asarray(Z, float)) - _cols(np.asarray(Zp, float)))) <= tol
 
 
 def test_empty_and_full_rank_rows():
