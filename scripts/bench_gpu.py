@@ -24,7 +24,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
+import re
 import sys
 import time
 
@@ -131,7 +133,8 @@ def main(argv=None) -> int:
         solver=repr(solver), warm_active_set=not a.no_warm_active_set,
         compacted_fallback=not a.no_compact, held_capacity=a.held_capacity,
         kkt=a.kkt, null_space=a.null_space, native=a.native,
-        dtype="float64" if a.x64 else "float32", repeats=a.repeats, results=[],
+        dtype="float64" if a.x64 else "float32", repeats=a.repeats,
+        xla_flags=os.environ.get("XLA_FLAGS", ""), results=[],
     )
     print(f"[bench_gpu] {nd} x {info['device']} ({info['platform']}), jax {jax.__version__}, "
           f"{info['dtype']}, {a.formulation}, {steps} steps/run", file=sys.stderr)
@@ -149,6 +152,12 @@ def main(argv=None) -> int:
                     "generated_code_size_in_bytes") if hasattr(ma, k)}
         except Exception:  # noqa: BLE001 - not every backend implements it
             mem = None
+        hlo = compiled.as_text() or ""
+        # Static instruction counts of the optimized program (every loop body once): how many
+        # kernels (fusions, library and custom calls) a step launches, and the loops around them.
+        kernels = {k: len(re.findall(pat, hlo)) for k, pat in (
+            ("fusion", r" fusion\("), ("custom_call", r" custom-call\("), ("while", r" while\("),
+            ("conditional", r" conditional\("))}
         out = jax.block_until_ready(compiled(*args))  # warm-up (allocations, autotuning)
         best = np.inf
         for _ in range(a.repeats):
@@ -156,7 +165,7 @@ def main(argv=None) -> int:
             jax.block_until_ready(compiled(*args))
             best = min(best, time.perf_counter() - t0)
         rec = dict(compile_s=t_compile, run_s=best, env_steps_per_s=batch * steps / best,
-                   memory_analysis=mem)
+                   memory_analysis=mem, hlo_instructions=kernels)
         if isinstance(out, sim.Rollout):  # how often the interior point ran
             rec["full_solve_frac"] = float(np.mean(np.asarray(out.metrics.n_full_solve))) / steps
         return rec
