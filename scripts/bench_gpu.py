@@ -50,6 +50,12 @@ def parse_args(argv=None):
     p.add_argument("--no-compact", action="store_true",
                    help="CascadeConfig(batch_axis=None): every env runs the interior point "
                         "(default: only the envs whose warm active set failed)")
+    p.add_argument("--fallback-capacity", type=float, default=None,
+                   help="CascadeConfig.fallback_capacity: envs per interior-point round of the "
+                        "compacted fallback, as a fraction of the batch (default 1/16)")
+    p.add_argument("--no-fallback", action="store_true",
+                   help="CascadeConfig(fallback=False): the fast path's candidate even where "
+                        "not certified (no interior point; measures the fallback's cost only)")
     p.add_argument("--held-capacity", type=int, default=None,
                    help="CascadeConfig.held_capacity: bound rows in the fast path's KKT "
                         "(default: the decision dimension)")
@@ -105,10 +111,13 @@ def main(argv=None) -> int:
     else:
         solver = qp.ADMMSettings() if a.admm_iters is None else qp.ADMMSettings(
             iters=a.admm_iters)
+    fallback_kw = ({} if a.fallback_capacity is None
+                   else {"fallback_capacity": a.fallback_capacity})
     ctrl = controller.paper_controller(robot, a.formulation, qp=solver,
                                        warm_active_set=not a.no_warm_active_set,
                                        batch_axis=None if a.no_compact else sim.BATCH_AXIS,
                                        held_capacity=a.held_capacity, kkt=a.kkt,
+                                       fallback=not a.no_fallback, **fallback_kw,
                                        null_space=a.null_space, native=a.native)
     ref = sim.home_tracking(ctrl, mx)
     act = np.asarray(robot.act_dof)
@@ -132,6 +141,7 @@ def main(argv=None) -> int:
         jax=jax.__version__, host=platform.node(), formulation=a.formulation, steps=steps,
         solver=repr(solver), warm_active_set=not a.no_warm_active_set,
         compacted_fallback=not a.no_compact, held_capacity=a.held_capacity,
+        fallback=not a.no_fallback, fallback_capacity=ctrl.config.fallback_capacity,
         kkt=a.kkt, null_space=a.null_space, native=a.native,
         dtype="float64" if a.x64 else "float32", repeats=a.repeats,
         xla_flags=os.environ.get("XLA_FLAGS", ""), results=[],
