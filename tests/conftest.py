@@ -2,6 +2,7 @@
 
 Also, for the suite's wall time on a 2-core CPU (CI):
 
+* XLA:CPU's LLVM backend at optimization level 0 (``XLA_FLAGS``; a level set there is kept);
 * the native C++ kernels built into a per-session temporary folder (``HQP_JAX_NATIVE_CACHE``);
 * a persistent JAX compilation cache in a per-session temporary folder (``JAX_*`` variables,
   so the subprocesses the tests start share it too): a computation compiled again — the same
@@ -22,6 +23,13 @@ import tempfile
 import pytest
 
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+if "xla_backend_optimization_level" not in os.environ["XLA_FLAGS"]:
+    # LLVM at -O0 for the suite (and its subprocesses), unless XLA_FLAGS sets a level: the
+    # suite is compile-bound, and this halves XLA:CPU compile times (a cascade step ~5 → ~2.5
+    # s); the whole CI suite went from 1144 to 856 s on the 2-core box. Results differ from
+    # the optimized build by round-off only, which every tolerance here allows for; timings
+    # come from the benchmark scripts, which keep XLA's default level.
+    os.environ["XLA_FLAGS"] += " --xla_backend_optimization_level=0"
 _OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ
 if _OWN_CACHE:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="hqp_jax_test_cache_")
