@@ -134,6 +134,12 @@ class CascadeConfig:
         rank_tol: threshold on the squared singular values of the row-normalized pinned rows
             (eigh: eigenvalues of their Gram matrix relative to max(1, the largest);
             Gram–Schmidt: the pivot residuals²) below which a direction counts as free.
+            Raised to ``100 ε`` of the dtype (float32: 1.2e-5). The default 1e-13 (σ ≈ 3e-7)
+            sits ~450 ε above float64's round-off, where rows that are dependent in exact
+            arithmetic land (σ² ≲ 1e-28 with Gram–Schmidt, ≲ 1e-14 · max(1, λ_max) with eigh).
+            A larger value hands a near-singular direction of the higher levels to the lower
+            ones: at the demo's wrist singularity (σ_min 1.6e-6), 1e-11 let level 2 move level
+            1's task (experiment 5's unlimited run: tracking RMS 10.16 mm; 10.09 with 1e-13).
         freeze_tol: a bound row is frozen for lower levels when its multiplier exceeds
             ``freeze_tol · (1 + ‖y‖_∞)`` and it is active to ``active_tol``.
         active_tol: primal activity tolerance for freezing (relative to ``1 + |bound|``).
@@ -156,7 +162,7 @@ class CascadeConfig:
     held_capacity: int | None = None
     kkt: str = "auto"
     null_space: str = "auto"
-    rank_tol: float = 1e-11
+    rank_tol: float = 1e-13
     freeze_tol: float = 1e-7
     active_tol: float = 1e-6
     clip_tol: float = 1e-6

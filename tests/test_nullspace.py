@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hqp_jax import nullspace
+from hqp_jax import cascade, nullspace
 
 
 def _stacks(count, n=15, r=40, seed=0):
@@ -139,6 +139,38 @@ def test_empty_and_full_rank_rows():
         assert int(d) == 0 and np.max(np.abs(np.asarray(Z))) == 0.0
         Z, d = nullspace.null_basis(jnp.zeros((4, n)), n, 1e-11, m)
         assert int(d) == n and np.allclose(np.asarray(Z) @ np.asarray(Z).T, np.eye(n))
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("method", ["eigh", "gram_schmidt", "native"])
+def test_default_threshold_keeps_a_near_singular_direction(method):
+    """The cascade's default rank threshold (float64) keeps a direction with σ ≈ 1.4e-6 (as at
+    the demo's wrist singularity, σ_min 1.6e-6) pinned, so a lower level cannot move the higher
+    task along it, while rows dependent in exact arithmetic still count as dependent: on 10
+    stacks of 9 random rows + one row 2e-6 away from another + 2 exact combinations (15
+    columns, rank 10), d = 5 and ‖R̂Z‖ ≤ 1e-9; the former 1e-11 gave d = 6 (σ² ≈ 2e-12)."""
+    native = method == "native"
+    if native:
+        from hqp_jax import native as native_mod
+
+        if not native_mod.available():
+            pytest.skip("no C++ compiler for the native kernels")
+        method = "gram_schmidt"
+    n = 15
+    tol = cascade.CascadeConfig().rank_tol
+    rng = np.random.default_rng(7)
+    for _ in range(10):
+        A = rng.normal(size=(9, n))
+        w = rng.normal(size=n)
+        w -= np.linalg.lstsq(A.T, w, rcond=None)[0] @ A  # off the rows' span: σ ≈ 1.4e-6
+        near = A[0] + 2e-6 * np.linalg.norm(A[0]) * w / np.linalg.norm(w)
+        R = np.vstack([A, near, A[1] + A[2], 0.5 * A[3] - A[4]])[rng.permutation(12)]
+        Z, d = nullspace.null_basis(jnp.asarray(R), n, tol, method, native)
+        assert int(d) == n - 10, (method, int(d))
+        Rn = R / np.linalg.norm(R, axis=1, keepdims=True)
+        assert np.max(np.abs(Rn @ np.asarray(Z))) <= 1e-9
+        _, d_old = nullspace.null_basis(jnp.asarray(R), n, 1e-11, method, native)
+        assert int(d_old) == n - 9
 
 
 @pytest.mark.timeout(300)
