@@ -77,8 +77,9 @@ PAPER_TABLE1_US = {
 }
 WARMUP = 50
 REF_FORMULATIONS = ("rhqp", "hqp")
-# The cascade's freezing rule (cascade.CascadeConfig defaults; see cascade._frozen).
-FREEZE_TOL, ACTIVE_TOL, RANK_TOL = 1e-7, 1e-6, 1e-11
+# The cascade's freezing and rank rules (cascade.CascadeConfig defaults, checked against them
+# in main once JAX may start; see cascade._frozen and hqp_jax.nullspace).
+FREEZE_TOL, ACTIVE_TOL, RANK_TOL = 1e-7, 1e-6, 1e-13
 
 
 def parse_args(argv=None):
@@ -451,6 +452,11 @@ def main(argv=None) -> int:
         # Synchronous dispatch: the compiled call returns when the torque is ready, so
         # rt.solve measures the computation, not just its enqueueing.
         jax.config.update("jax_cpu_enable_async_dispatch", False)
+    from hqp_jax import cascade
+
+    cfg = cascade.CascadeConfig()
+    if (FREEZE_TOL, ACTIVE_TOL, RANK_TOL) != (cfg.freeze_tol, cfg.active_tol, cfg.rank_tol):
+        raise RuntimeError("the reference cascade's tolerances no longer match CascadeConfig's")
 
     report: dict = {"machine": {**machine_info(a.quiet_box), "pinned_cpu": pinned},
                     "args": {"steps": a.steps, "methods": a.methods, "ref_every": a.ref_every,
