@@ -65,7 +65,7 @@ NON_FINITE_INPUT = 1  # non-finite terms/targets/gains/bounds: the fallback torq
 # (INFEASIBLE with the fallback torque: torque bounds with lower > upper were passed.)
 QP_NOT_SOLVED = 2  # some level's QP did not reach tolerance (see per-level status)
 CLIPPED = 4  # the safety clip changed τ by more than clip_tol
-INFEASIBLE = 8  # some level's QP reported primal infeasibility (bounds contradictory)
+INFEASIBLE = 8  # some level's QP reported primal infeasibility, or q̲̈ > q̈̄ (contradictory)
 INVALID_MODEL = 16  # M is not symmetric positive definite (Cholesky failed): fallback torque
 
 
@@ -620,6 +620,12 @@ def solve(
     for li in info_levels:
         status |= jnp.where(li.status == qpsolve.SOLVED, OK, QP_NOT_SOLVED)
         status |= jnp.where(li.status == qpsolve.PRIMAL_INFEASIBLE, INFEASIBLE, OK)
+    if config.accel_bounds and config.formulation != "osf":
+        # q̲̈ > q̈̄ makes every level infeasible however small the gap, but a gap under the
+        # solvers' tolerances (~1e-8 relative) can pass as feasible (scripts/fuzz.py: a gap of
+        # 8.6e-8 rad/s² at |q̈| ≈ 22 was reported OK): checked directly, as τ̲ > τ̄ is. The
+        # torque stays the cascade's (inside the torque box); only the status says so.
+        status |= jnp.where(jnp.all(safe_bounds.qdd_min <= safe_bounds.qdd_max), OK, INFEASIBLE)
     # When the fallback torque is returned, the bits of the discarded solve do not apply:
     # report why the input was rejected instead.
     rejected = (jnp.where(finite, OK, NON_FINITE_INPUT) | jnp.where(ordered, OK, INFEASIBLE)

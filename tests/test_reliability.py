@@ -321,6 +321,16 @@ def test_contradictory_acceleration_bounds(formulation):
     assert status_of(info) != cascade.OK
     assert_finite_tree(state)
     assert_finite_tree((info.qdd, info.clip))
+    # A gap below the solvers' tolerances is flagged too (scripts/fuzz.py found 8.6e-8 passing
+    # as OK): the INFEASIBLE bit is set from the bounds themselves.
+    _, info_clean, _ = step(formulation)(t, p, ctrl.init_state())
+    qdd = float(info_clean.qdd[j])  # the gap sits at the unconstrained solution
+    for gap in (8.6e-8, 1e-12):
+        b = p.bounds._replace(qdd_min=p.bounds.qdd_min.at[j].set(qdd + gap),
+                              qdd_max=p.bounds.qdd_max.at[j].set(qdd))
+        tau, info_g, _ = step(formulation)(t, p._replace(bounds=b), ctrl.init_state())
+        assert_safe_torque(tau, b)
+        assert status_of(info_g) & cascade.INFEASIBLE, (gap, status_of(info_g))
 
 
 # ---------------------------------------------------------------------------------------------
