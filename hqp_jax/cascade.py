@@ -585,6 +585,12 @@ def solve(
         state = init_state(config, nv, [r.A.shape[0] for r in levels])
     finite = _finite((terms, levels, bounds))
     ordered = jnp.all(bounds.tau_min <= bounds.tau_max)
+    # q̲̈ > q̈̄ makes every level infeasible however small the gap, but a gap under the solvers'
+    # tolerances (~1e-8 relative) can pass as feasible (scripts/fuzz.py: 8.6e-8 rad/s² at
+    # |q̈| ≈ 22 was reported OK), so it is checked here too. Unlike τ̲ > τ̄ it is not rejected:
+    # the torque stays the cascade's (inside the torque box), only INFEASIBLE says so.
+    qdd_ordered = (jnp.all(bounds.qdd_min <= bounds.qdd_max)
+                   if config.accel_bounds and config.formulation != "osf" else True)
     safe_terms, safe_levels, safe_bounds = _sanitize((terms, levels, bounds))
     # M is symmetric by definition; a slightly (or badly) asymmetric input is used through its
     # symmetric part, so that every factorization below sees the same matrix (osf's Cholesky
@@ -620,12 +626,7 @@ def solve(
     for li in info_levels:
         status |= jnp.where(li.status == qpsolve.SOLVED, OK, QP_NOT_SOLVED)
         status |= jnp.where(li.status == qpsolve.PRIMAL_INFEASIBLE, INFEASIBLE, OK)
-    if config.accel_bounds and config.formulation != "osf":
-        # q̲̈ > q̈̄ makes every level infeasible however small the gap, but a gap under the
-        # solvers' tolerances (~1e-8 relative) can pass as feasible (scripts/fuzz.py: a gap of
-        # 8.6e-8 rad/s² at |q̈| ≈ 22 was reported OK): checked directly, as τ̲ > τ̄ is. The
-        # torque stays the cascade's (inside the torque box); only the status says so.
-        status |= jnp.where(jnp.all(safe_bounds.qdd_min <= safe_bounds.qdd_max), OK, INFEASIBLE)
+    status |= jnp.where(qdd_ordered, OK, INFEASIBLE)
     # When the fallback torque is returned, the bits of the discarded solve do not apply:
     # report why the input was rejected instead.
     rejected = (jnp.where(finite, OK, NON_FINITE_INPUT) | jnp.where(ordered, OK, INFEASIBLE)

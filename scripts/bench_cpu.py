@@ -56,6 +56,7 @@ import os
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
 
 import argparse  # noqa: E402
+import functools  # noqa: E402
 import gc  # noqa: E402
 import json  # noqa: E402
 import pathlib  # noqa: E402
@@ -77,9 +78,6 @@ PAPER_TABLE1_US = {
 }
 WARMUP = 50
 REF_FORMULATIONS = ("rhqp", "hqp")
-# The cascade's freezing and rank rules (cascade.CascadeConfig defaults, checked against them
-# in main once JAX may start; see cascade._frozen and hqp_jax.nullspace).
-FREEZE_TOL, ACTIVE_TOL, RANK_TOL = 1e-7, 1e-6, 1e-13
 
 
 def parse_args(argv=None):
@@ -216,6 +214,15 @@ def run_method(meth: str, steps: int, ref_every: int, duration: float,
 # Reference cascades in numpy (cascade._hierarchy with an exact solver per level)
 
 
+@functools.cache
+def _config():
+    """The cascade's defaults, whose freezing and rank rules the reference follows (imported
+    on first use: after main has pinned the CPU and configured JAX)."""
+    from hqp_jax import cascade
+
+    return cascade.CascadeConfig()
+
+
 def null_basis(R: np.ndarray, n_x: int) -> np.ndarray:
     """Orthonormal basis (n_x, d) of the null space of the rows R (cascade._null_basis rule:
     rows normalized, eigenvalues of R̂ᵀR̂ ≤ rank_tol·max(1, λ_max) are free), free columns only."""
@@ -224,14 +231,15 @@ def null_basis(R: np.ndarray, n_x: int) -> np.ndarray:
     nrm = np.linalg.norm(R, axis=1, keepdims=True)
     Rn = np.where(nrm > 0, R / np.where(nrm > 0, nrm, 1.0), 0.0)
     lam, V = np.linalg.eigh(Rn.T @ Rn)
-    return V[:, lam <= RANK_TOL * max(1.0, lam[-1])]
+    return V[:, lam <= _config().rank_tol * max(1.0, lam[-1])]
 
 
 def frozen_rows(y, Cx, lo, hi, eq) -> np.ndarray:
     """cascade._frozen: active bound rows with a clearly non-zero multiplier (y > 0 upper)."""
-    thr = FREEZE_TOL * (1.0 + np.max(np.where(eq, 0.0, np.abs(y)), initial=0.0))
-    at_lo = (y < -thr) & (Cx - lo <= ACTIVE_TOL * (1.0 + np.abs(lo)))
-    at_hi = (y > thr) & (hi - Cx <= ACTIVE_TOL * (1.0 + np.abs(hi)))
+    cfg = _config()
+    thr = cfg.freeze_tol * (1.0 + np.max(np.where(eq, 0.0, np.abs(y)), initial=0.0))
+    at_lo = (y < -thr) & (Cx - lo <= cfg.active_tol * (1.0 + np.abs(lo)))
+    at_hi = (y > thr) & (hi - Cx <= cfg.active_tol * (1.0 + np.abs(hi)))
     return (at_lo | at_hi) & ~eq
 
 
@@ -452,11 +460,6 @@ def main(argv=None) -> int:
         # Synchronous dispatch: the compiled call returns when the torque is ready, so
         # rt.solve measures the computation, not just its enqueueing.
         jax.config.update("jax_cpu_enable_async_dispatch", False)
-    from hqp_jax import cascade
-
-    cfg = cascade.CascadeConfig()
-    if (FREEZE_TOL, ACTIVE_TOL, RANK_TOL) != (cfg.freeze_tol, cfg.active_tol, cfg.rank_tol):
-        raise RuntimeError("the reference cascade's tolerances no longer match CascadeConfig's")
 
     report: dict = {"machine": {**machine_info(a.quiet_box), "pinned_cpu": pinned},
                     "args": {"steps": a.steps, "methods": a.methods, "ref_every": a.ref_every,

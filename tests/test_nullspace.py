@@ -42,6 +42,22 @@ def _rows(A):
     return np.einsum("bji,bjk->bik", A, A)
 
 
+def _require_native():
+    from hqp_jax import native
+
+    if not native.available():
+        pytest.skip("no C++ compiler for the native kernels")
+
+
+def _impl(method):
+    """A test's ``method`` parameter → (``null_basis`` method, ``native``): ``"native"`` is
+    the Gram–Schmidt run as the C++ kernel."""
+    if method != "native":
+        return method, False
+    _require_native()
+    return "gram_schmidt", True
+
+
 def _check(R, Z, d, tol):
     n = R.shape[1]
     true_rank = np.linalg.matrix_rank(R)
@@ -96,8 +112,7 @@ def test_native_kernel_spans_the_same_subspaces(dtype):
     Z orthonormal to the same tolerance."""
     from hqp_jax import native
 
-    if not native.available():
-        pytest.skip("no C++ compiler for the native kernels")
+    _require_native()
     tol = 1e-12 if dtype == jnp.float64 else 1e-5
     Rs = jnp.asarray(_stacks(24, r=57), dtype)
     Rn = Rs / jnp.linalg.norm(Rs, axis=2, keepdims=True).clip(1e-30)
@@ -149,13 +164,7 @@ def test_default_threshold_keeps_a_near_singular_direction(method):
     task along it, while rows dependent in exact arithmetic still count as dependent: on 10
     stacks of 9 random rows + one row 2e-6 away from another + 2 exact combinations (15
     columns, rank 10), d = 5 and ‖R̂Z‖ ≤ 1e-9; the former 1e-11 gave d = 6 (σ² ≈ 2e-12)."""
-    native = method == "native"
-    if native:
-        from hqp_jax import native as native_mod
-
-        if not native_mod.available():
-            pytest.skip("no C++ compiler for the native kernels")
-        method = "gram_schmidt"
+    method, native = _impl(method)
     n = 15
     tol = cascade.CascadeConfig().rank_tol
     rng = np.random.default_rng(7)
@@ -179,13 +188,7 @@ def test_projector_derivative_matches_finite_differences(method):
     """d(ZZᵀ)/dR along a rank-preserving direction (the dependent rows move with the ones they
     depend on) vs central differences (step 1e-6): 1e-6 relative to the largest entry, on 5
     stacks of rank 9 in 15 columns (``native``: the Gram–Schmidt's C++ kernel as primal)."""
-    native = method == "native"
-    if native:
-        from hqp_jax import native as native_mod
-
-        if not native_mod.available():
-            pytest.skip("no C++ compiler for the native kernels")
-        method = "gram_schmidt"
+    method, native = _impl(method)
     rng = np.random.default_rng(3)
     n = 15
     proj = jax.jit(lambda R: (lambda Z: Z @ Z.T)(
@@ -243,10 +246,7 @@ def test_cascade_torque_is_the_same_with_either_method(formulation, native):
     import test_cascade as tc
 
     if native:
-        from hqp_jax import native as native_mod
-
-        if not native_mod.available():
-            pytest.skip("no C++ compiler for the native kernels")
+        _require_native()
     states = tc.random_terms(40, seed=0)
     params = tc.random_params(tc.BASE, states, seed=1)
     out = {}
