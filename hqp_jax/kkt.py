@@ -84,23 +84,27 @@ def solve(K0: jax.Array, reg: jax.Array, rhs: jax.Array, pull: jax.Array, refine
     return sweep_jax(K0, reg, rhs, pull, refine)
 
 
-def _sweep_inverse(a: jax.Array, n: int) -> jax.Array:
+def _sweep_inverse(a: jax.Array, n: int, loop: bool = False) -> jax.Array:
     """``n`` Gauss–Jordan sweeps of ``a`` (N, N), each on the largest remaining |diagonal| of
     the first ``n`` indices: for a matrix whose trailing N − n block is the identity and
-    decoupled (the padding), the result is ``a⁻¹``. Written
-    with masks only (no dynamic indexing), so the same code lowers to a Triton kernel."""
+    decoupled (the padding), the result is ``a⁻¹``. Valid without row exchanges for a
+    quasi-definite or a positive definite ``a``. Written with masks only (no dynamic
+    indexing), so the same code lowers to a Triton kernel. ``loop``: the sweeps in one
+    ``lax.fori_loop`` (the same arithmetic; a smaller program) instead of unrolled."""
     N = a.shape[0]
     rows = jax.lax.broadcasted_iota(jnp.int32, (N, N), 0)
     cols = jax.lax.broadcasted_iota(jnp.int32, (N, N), 1)
     idx = jax.lax.broadcasted_iota(jnp.int32, (N,), 0)
-    done = idx >= n  # the padding is never swept
-    for _ in range(n):
+    done = (idx >= n).astype(jnp.int32)  # the padding is never swept (0/1: a loop carry)
+
+    def sweep(_, carry):
+        a, done = carry
         # Diagonal pivoting: the largest |diagonal| not yet swept (any symmetric order works
         # for a quasi-definite matrix; this one keeps the growth down).
         diag = jnp.sum(jnp.where(rows == cols, a, 0.0), axis=1)
-        cand = jnp.where(done, -1.0, jnp.abs(diag))
+        cand = jnp.where(done > 0, -1.0, jnp.abs(diag))
         k = jnp.min(jnp.where(cand == jnp.max(cand), idx, N))
-        done = done | (idx == k)
+        done = jnp.where(idx == k, 1, done)
         row = jnp.sum(jnp.where(rows == k, a, 0.0), axis=0)  # a[k, :]
         col = jnp.sum(jnp.where(cols == k, a, 0.0), axis=1)  # a[:, k]
         inv = 1.0 / jnp.sum(jnp.where(idx == k, row, 0.0))
@@ -108,6 +112,12 @@ def _sweep_inverse(a: jax.Array, n: int) -> jax.Array:
         a = jnp.where(rows == k, (row * inv)[None, :], a)
         a = jnp.where(cols == k, -(col * inv)[:, None], a)
         a = jnp.where((rows == k) & (cols == k), inv, a)
+        return a, done
+
+    if loop:
+        return jax.lax.fori_loop(0, n, sweep, (a, done))[0]
+    for i in range(n):
+        a, done = sweep(i, (a, done))
     return a
 
 

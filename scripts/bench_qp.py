@@ -92,9 +92,12 @@ def parse_args(argv=None):
     p.add_argument("--polish-iters", type=int, default=4, help="ADMMSettings.polish_iters")
     p.add_argument("--no-polish", action="store_true", help="ADMMSettings.polish = False")
     p.add_argument("--unroll", type=int, default=1, help="ADMMSettings.unroll")
-    p.add_argument("--solver", default="admm", choices=("admm", "native", "ipm"),
+    p.add_argument("--solver", default="admm", choices=("admm", "native", "kernel", "ipm"),
                    help="hqp_jax.qp (ADMM), hqp_jax.native (the same ADMM as one C++ kernel, "
-                        "CPU) or hqp_jax.ipm (interior point)")
+                        "CPU), hqp_jax.qp_kernel (the same ADMM as one Pallas kernel, GPU; "
+                        "its plain-JAX form elsewhere) or hqp_jax.ipm (interior point)")
+    p.add_argument("--num-warps", type=int, default=1,
+                   help="Triton warps per QP of --solver kernel")
     p.add_argument("--ipm-iters", type=int, default=50, help="IPMSettings.iters")
     p.add_argument("--ipm-no-polish", action="store_true",
                    help="IPMSettings.polish = False (default: the active-set polish on)")
@@ -351,16 +354,26 @@ class Native:
     admm: object
 
 
+@dataclasses.dataclass(frozen=True)
+class Kernel:
+    """``ADMMSettings`` solved by :func:`hqp_jax.qp_kernel.solve` (hashable: a jit static arg)."""
+
+    admm: object
+    num_warps: int = 1
+
+
 def solve_any(qp, settings, warm=None):
-    """``hqp_jax.qp.solve``, ``hqp_jax.native.solve`` or ``hqp_jax.ipm.solve``, by the type of
-    ``settings`` (static)."""
-    from hqp_jax import ipm, native
+    """``hqp_jax.qp.solve``, ``hqp_jax.native.solve``, ``hqp_jax.qp_kernel.solve`` or
+    ``hqp_jax.ipm.solve``, by the type of ``settings`` (static)."""
+    from hqp_jax import ipm, native, qp_kernel
     from hqp_jax import qp as qpmod
 
     if isinstance(settings, ipm.IPMSettings):
         return ipm.solve(qp, settings, warm)
     if isinstance(settings, Native):
         return native.solve(qp, settings.admm, warm)
+    if isinstance(settings, Kernel):
+        return qp_kernel.solve(qp, settings.admm, warm, num_warps=settings.num_warps)
     return qpmod.solve(qp, settings, warm)
 
 
@@ -565,8 +578,9 @@ def print_report(out: dict) -> None:
         print(f"settings: interior point, iters={s['iters']} tol={s['tol']} "
               f"polish={s['polish']}")
     else:
-        name = "ADMM (hqp_jax.native C++ kernel)" if out["config"].get("solver") == "native" \
-            else "ADMM"
+        name = {"native": "ADMM (hqp_jax.native C++ kernel)",
+                "kernel": "ADMM (hqp_jax.qp_kernel Pallas kernel)"}.get(
+                    out["config"].get("solver"), "ADMM")
         print(f"settings: {name}, iters={s['iters']} rho={s['rho']} ruiz={s['ruiz_iters']} "
               f"polish={s['polish']} rounds={s['polish_rounds']} "
               f"polish_iters={s['polish_iters']}")
@@ -651,6 +665,12 @@ def main(argv=None) -> int:
             print("[bench_qp] the iteration sweep runs hqp_jax.qp's iterate: skipped for "
                   "--solver native (same iterations)", flush=True)
             a.skip_sweep = True
+    if a.solver == "kernel":
+        settings = Kernel(settings, a.num_warps)
+        if not a.skip_sweep:
+            print("[bench_qp] the iteration sweep runs hqp_jax.qp's iterate: skipped for "
+                  "--solver kernel (same iterations)", flush=True)
+            a.skip_sweep = True
     print(f"[bench_qp] device {dev} ({getattr(dev, 'device_kind', '')}), {a.dtype}, "
           f"source {a.source}", flush=True)
 
@@ -672,7 +692,8 @@ def main(argv=None) -> int:
         machine=machine_info(dev),
         config=dict(
             argv=sys.argv[1:] if argv is None else list(argv), source=a.source,
-            dtype=a.dtype, device=a.device, solver=a.solver, n_solves=a.n_solves,
+            dtype=a.dtype, device=a.device, solver=a.solver, num_warps=a.num_warps,
+            n_solves=a.n_solves,
             sweep=a.sweep,
             batches=a.batches, chunk=a.chunk, refs=a.refs, quick=a.quick,
             settings={k: getattr(admm_settings, k) for k in admm_settings.__dataclass_fields__},

@@ -1,0 +1,414 @@
+r"""The ADMM solve of :mod:`hqp_jax.qp` as one fused GPU kernel (Pallas → Triton).
+
+On a GPU, :func:`hqp_jax.qp.solve` under ``vmap`` is a long chain of small batched XLA kernels
+(Ruiz passes, a Cholesky and its inverse, 50 iterations of a mat-vec and the clips, three
+polish rounds, residuals): each reads and writes the whole batch's matrices from and to device
+memory, so a batch of level QPs is memory- and launch-bound (2.0 × 10⁶ QPs/s on an H100 at
+batch 65 536, ``README.md``). :func:`solve` runs the **same algorithm** — the same canonical
+form ``min ½xᵀPx + qᵀx  s.t.  l ≤ Ax ≤ u``, settings, Ruiz equilibration, per-row ρ, iteration,
+polish, OSQP residuals, infeasibility certificates and status codes (the math is in
+:mod:`hqp_jax.qp`'s module docstring) — as **one** kernel: under ``vmap`` one program per QP,
+its matrices loaded once into registers, every iteration on-chip, one write of the answer.
+
+Differences from :func:`hqp_jax.qp.solve` (round-off only):
+
+* ``K⁻¹`` is an explicit inverse by Gauss–Jordan sweeps with diagonal pivoting
+  (:func:`hqp_jax.kkt._sweep_inverse`; valid without row exchanges: K is positive definite)
+  instead of the inverse from a Cholesky factor; the polish keeps Cholesky solves (by masked
+  substitution);
+* an iteration applies ``K⁻¹`` and ``A~`` as three mat-vecs (as :mod:`hqp_jax.native` does)
+  instead of one folded ``(n + m)``-square iteration matrix;
+* every product is an elementwise multiply and a reduction (no ``dot``: Triton's ``dot`` runs
+  float32 in TF32, and the blocks are too small for tensor cores anyway).
+
+Shapes are padded to powers of two (Triton blocks), ``N = max(16, 2^⌈log₂ n⌉)`` variables and
+``M = max(16, 2^⌈log₂ m⌉)`` rows: padded variables are decoupled (``P = I``, ``q = 0``, zero
+columns of ``A``), padded rows free (``A`` row 0, ``l = −∞``, ``u = +∞``); the solution of the
+padded problem restricted to the first ``n`` variables is the original one, and the cost scaling
+averages over the real columns only, so the scaled problem is the same as well.
+
+Implementations (``impl``): ``"pallas"`` (the kernel; GPU), ``"interpret"`` (the kernel in
+Pallas's interpret mode: any backend, slow; what the CPU tests run), ``"xla"`` (the kernel's
+body as plain JAX ops under ``vmap``: the same arithmetic on any backend), ``"auto"``
+(``"pallas"`` on a GPU, ``"xla"`` elsewhere).
+
+``jit``, ``vmap`` and ``grad``: gradients are always the implicit mode of :mod:`hqp_jax.qp`
+(the ``custom_vjp`` through the KKT system of the identified active set), whatever
+``ADMMSettings.grad`` says; there is no unrolled graph through a kernel. float32 and float64.
+Non-finite input: status ``NON_FINITE``, the sanitized warm start as output, zero gradients.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from hqp_jax import kkt
+from hqp_jax import qp as qpmod
+
+__all__ = ["IMPLS", "resolve", "solve"]
+
+IMPLS = ("auto", "pallas", "interpret", "xla")
+_NUM_WARPS = 1  # one warp per QP: a 32 × 16 block is 16 registers per thread
+_INFO = 16  # (prim, dual, status, polished) packed in one power-of-two vector
+
+
+def resolve(impl: str) -> str:
+    """``"auto"`` → ``"pallas"`` on a GPU backend, ``"xla"`` otherwise; others unchanged."""
+    if impl not in IMPLS:
+        raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
+    if impl == "auto":
+        return "pallas" if jax.default_backend() == "gpu" else "xla"
+    return impl
+
+
+def _pow2(k: int) -> int:
+    return max(16, 1 << (k - 1).bit_length())
+
+
+# --------------------------------------------------------------------------------------------
+# block arithmetic (masks and reductions only: every line lowers to Triton)
+
+
+def _fin(v):
+    return jnp.abs(v) < jnp.inf  # False for ±inf and NaN
+
+
+def _all(b):
+    f = jnp.where(b, 1.0, 0.0)
+    if f.ndim == 2:
+        f = jnp.min(f, axis=1)
+    return jnp.min(f) > 0.5
+
+
+def _norm(v):
+    return jnp.max(jnp.abs(v))
+
+
+def _mv(A, x):
+    """``A x`` for A (r, c), x (c,)."""
+    return jnp.sum(A * x[None, :], axis=1)
+
+
+def _mtv(A, y):
+    """``Aᵀ y`` for A (r, c), y (r,)."""
+    return jnp.sum(A * y[:, None], axis=0)
+
+
+def _gram(A, w):
+    """``Aᵀ diag(w) A`` (c, c), one column per loop step."""
+    r, c = A.shape
+    colsA = lax.broadcasted_iota(jnp.int32, (r, c), 1)
+    cols = lax.broadcasted_iota(jnp.int32, (c, c), 1)
+
+    def body(j, G):
+        aj = jnp.sum(jnp.where(colsA == j, A, 0.0), axis=1)  # A[:, j]
+        return jnp.where(cols == j, _mtv(A, w * aj)[:, None], G)
+
+    return lax.fori_loop(0, c, body, jnp.zeros((c, c), A.dtype))
+
+
+def _clip_scale(s):
+    return jnp.where(s < 1e-4, 1.0, jnp.minimum(s, 1e4))
+
+
+def _inverse(K, n, eye, pad):
+    """``K⁻¹`` of a positive definite (N, N) block whose padded part is decoupled."""
+    return kkt._sweep_inverse(jnp.where(pad, jnp.where(eye, 1.0, 0.0), K), n, loop=True)
+
+
+def _cholesky(K, n, eye, pad):
+    """Lower Cholesky factor of a positive definite (N, N) block (right-looking, one column
+    per loop step over the first ``n``; the padded part becomes the identity). Not positive
+    definite: NaN, as LAPACK's would be unusable (the polish then rejects its point)."""
+    N = K.shape[0]
+    rows = lax.broadcasted_iota(jnp.int32, (N, N), 0)
+    cols = lax.broadcasted_iota(jnp.int32, (N, N), 1)
+    idx = lax.broadcasted_iota(jnp.int32, (N,), 0)
+
+    def body(k, a):
+        col = jnp.sum(jnp.where(cols == k, a, 0.0), axis=1)  # a[:, k]
+        d = jnp.sqrt(jnp.sum(jnp.where(idx == k, col, 0.0)))
+        lk = jnp.where(idx > k, col / d, jnp.where(idx == k, d, 0.0))
+        a = jnp.where((rows > k) & (cols > k), a - lk[:, None] * lk[None, :], a)
+        return jnp.where(cols == k, lk[:, None], a)
+
+    L = lax.fori_loop(0, n, body, jnp.where(pad, jnp.where(eye, 1.0, 0.0), K))
+    return jnp.where(cols > rows, 0.0, L)
+
+
+def _cho_solve(L, b, n):
+    """``(L Lᵀ)⁻¹ b`` by forward and back substitution over the first ``n`` indices."""
+    N = L.shape[0]
+    rows = lax.broadcasted_iota(jnp.int32, (N, N), 0)
+    cols = lax.broadcasted_iota(jnp.int32, (N, N), 1)
+    idx = lax.broadcasted_iota(jnp.int32, (N,), 0)
+    diag = jnp.sum(jnp.where(rows == cols, L, 0.0), axis=1)
+
+    def fwd(k, y):  # L y = b, column k of L eliminates y_k from the rows below
+        lk = jnp.sum(jnp.where(cols == k, L, 0.0), axis=1)
+        yk = jnp.sum(jnp.where(idx == k, y / diag, 0.0))
+        return jnp.where(idx == k, yk, jnp.where(idx > k, y - lk * yk, y))
+
+    def bwd(i, x):  # Lᵀ x = y, row k of L eliminates x_k from the rows above
+        k = n - 1 - i
+        lk = jnp.sum(jnp.where(rows == k, L, 0.0), axis=0)
+        xk = jnp.sum(jnp.where(idx == k, x / diag, 0.0))
+        return jnp.where(idx == k, xk, jnp.where(idx < k, x - lk * xk, x))
+
+    return lax.fori_loop(0, n, bwd, lax.fori_loop(0, n, fwd, b))
+
+
+# --------------------------------------------------------------------------------------------
+# one padded QP
+
+
+def _solve_padded(P, q, A, l, u, x0, z0, y0, *, n: int, m: int, s: qpmod.ADMMSettings):
+    """The whole solve of one padded QP (N, M as above); returns padded ``x, z, y`` and
+    ``(prim, dual, status, polished)`` as scalars of the data's dtype."""
+    N, M = q.shape[0], l.shape[0]
+    dtype = q.dtype
+    prho, delta = qpmod._polish_params(s, dtype)
+    rN = lax.broadcasted_iota(jnp.int32, (N, N), 0)
+    cN = lax.broadcasted_iota(jnp.int32, (N, N), 1)
+    eye = rN == cN
+    pad2 = (rN >= n) | (cN >= n)
+    real = lax.broadcasted_iota(jnp.int32, (N,), 0) < n
+
+    # sanitize (qp._sanitize): a non-finite problem becomes a harmless one
+    ok = _all(_fin(P)) & _all(_fin(q)) & _all(_fin(A)) & _all(l == l) & _all(u == u)
+    P = jnp.where(ok, P, jnp.where(eye, 1.0, 0.0))
+    q = jnp.where(ok, q, 0.0)
+    A = jnp.where(ok, A, 0.0)
+    l = jnp.where(ok, l, -jnp.inf)
+    u = jnp.where(ok, u, jnp.inf)
+    x0, z0, y0 = (jnp.where(_fin(v), v, 0.0) for v in (x0, z0, y0))
+
+    # Ruiz equilibration (qp._ruiz); the cost scaling averages over the real columns only
+    def ruiz(_, st):
+        Ps, qs, As, D, E, c = st
+        col = jnp.maximum(jnp.max(jnp.abs(Ps), axis=0), jnp.max(jnp.abs(As), axis=0))
+        dD = 1.0 / jnp.sqrt(_clip_scale(col))
+        dE = 1.0 / jnp.sqrt(_clip_scale(jnp.max(jnp.abs(As), axis=1)))
+        Ps = dD[:, None] * Ps * dD[None, :]
+        As = dE[:, None] * As * dD[None, :]
+        qs = dD * qs
+        mean = jnp.sum(jnp.where(real, jnp.max(jnp.abs(Ps), axis=0), 0.0)) / n
+        gamma = 1.0 / _clip_scale(jnp.maximum(mean, _norm(qs)))
+        return gamma * Ps, gamma * qs, As, D * dD, E * dE, gamma * c
+
+    D, E, c = jnp.ones(N, dtype), jnp.ones(M, dtype), jnp.ones((), dtype)
+    if s.ruiz_iters > 0:
+        _, _, _, D, E, c = lax.fori_loop(0, s.ruiz_iters, ruiz, (P, q, A, D, E, c))
+
+    # setup (qp.setup)
+    Ps = c * (D[:, None] * P * D[None, :])
+    qs = c * D * q
+    As = E[:, None] * A * D[None, :]
+    l_inf, u_inf = l <= -qpmod.INF_BOUND, u >= qpmod.INF_BOUND
+    ls = jnp.where(l_inf, -jnp.inf, E * jnp.where(l_inf, 0.0, l))
+    us = jnp.where(u_inf, jnp.inf, E * jnp.where(u_inf, 0.0, u))
+    eq = (l == u) & ~l_inf & ~u_inf
+    rho = jnp.where(l_inf & u_inf, s.rho_min,
+                    jnp.where(eq, s.rho * s.rho_eq_scale, s.rho)).astype(dtype)
+    Kinv = _inverse(Ps + jnp.where(eye, s.sigma, 0.0) + _gram(As, rho), n, eye, pad2)
+
+    def step(x, z, y):
+        xt = _mv(Kinv, s.sigma * x - qs + _mtv(As, rho * z - y))
+        zt = _mv(As, xt)
+        x = s.alpha * xt + (1.0 - s.alpha) * x
+        zr = s.alpha * zt + (1.0 - s.alpha) * z
+        zn = jnp.clip(zr + y / rho, ls, us)
+        return x, zn, y + rho * (zr - zn)
+
+    # warm start in scaled variables, iters - 1 steps, keep the previous, one more
+    xs, zs, ys = x0 / D, E * z0, c * y0 / E
+    if s.iters > 1:
+        xs, zs, ys = lax.fori_loop(0, s.iters - 1, lambda _, v: step(*v), (xs, zs, ys))
+    xp, yp = xs, ys
+    xs, zs, ys = step(xs, zs, ys)
+
+    def unscale(x, z, y):
+        return D * x, z / E, E * y / c
+
+    def residuals(x, z, y):
+        Ax, Px, Aty = _mv(A, x), _mv(P, x), _mtv(A, y)
+        prim, dual = _norm(Ax - z), _norm(Px + q + Aty)
+        ptol = jnp.maximum(_norm(Ax), _norm(z))
+        dtol = jnp.maximum(jnp.maximum(_norm(Px), _norm(Aty)), _norm(q))
+        return prim, dual, ptol, dtol
+
+    x, z, y = unscale(xs, zs, ys)
+    prim, dual, ptol, dtol = residuals(x, z, y)
+    polished = jnp.zeros((), bool)
+    if s.polish:
+        cx, cz, cy = xs, zs, ys
+        for _ in range(s.polish_rounds):
+            # qp._polish on the scaled problem: OSQP's active set, then the proximal method
+            # of multipliers with one inverse of P~ + δI + ρ_p A~ᵀ W A~
+            lower = (cz - ls < -cy) & ~eq
+            upper = (us - cz < cy) & ~eq & ~lower
+            lower = lower | (eq & (cy < 0))
+            upper = upper | (eq & (cy >= 0))
+            act = jnp.where(lower | upper, 1.0, 0.0).astype(dtype)
+            b = jnp.where(lower, jnp.where(_fin(ls), ls, 0.0), 0.0) + jnp.where(
+                upper, jnp.where(_fin(us), us, 0.0), 0.0)
+            Aw = act[:, None] * As
+            # a Cholesky solve, not an inverse: the penalty ρ_p makes K_p ill-conditioned
+            # (~ρ_p/δ), benignly so for triangular solves but not for an explicit inverse,
+            # whose error in A~x then returns ρ_p-amplified in y (measured: rejected polishes)
+            Lp = _cholesky(Ps + jnp.where(eye, delta, 0.0) + _gram(As, prho * act), n, eye,
+                           pad2)
+            rhs0 = prho * _mtv(Aw, b) - qs
+
+            def prox(_, v, Lp=Lp, rhs0=rhs0, Aw=Aw, act=act, b=b):
+                px, py = v
+                px = _cho_solve(Lp, delta * px + rhs0 - _mtv(Aw, py), n)
+                return px, act * (py + prho * (_mv(As, px) - b))
+
+            px, py = lax.fori_loop(0, s.polish_iters, prox, (cx, act * cy))
+            pz = jnp.clip(_mv(As, px), ls, us)
+            ox, oz, oy = unscale(px, pz, py)
+            prim_p, dual_p, ptol_p, dtol_p = residuals(ox, oz, oy)
+            tol_p = s.eps_abs + s.eps_rel * ptol_p
+            tol_d = s.eps_abs + s.eps_rel * dtol_p
+            sign_ok = _all(jnp.where(lower & ~eq, oy <= tol_d, True)) & _all(
+                jnp.where(upper & ~eq, oy >= -tol_d, True))
+            finite = _all(_fin(ox)) & _all(_fin(oy))
+            acc = (finite & sign_ok & (prim_p <= jnp.maximum(prim, tol_p))
+                   & (dual_p <= jnp.maximum(dual, tol_d)))
+            x, z, y = (jnp.where(acc, a, b_) for a, b_ in ((ox, x), (oz, z), (oy, y)))
+            prim, dual = jnp.where(acc, prim_p, prim), jnp.where(acc, dual_p, dual)
+            ptol, dtol = jnp.where(acc, ptol_p, ptol), jnp.where(acc, dtol_p, dtol)
+            polished = polished | acc
+            cx = jnp.where(_fin(px), px, 0.0)
+            cz, cy = _mv(As, cx), jnp.where(_fin(py), py, 0.0)
+    solved = (prim <= s.eps_abs + s.eps_rel * ptol) & (dual <= s.eps_abs + s.eps_rel * dtol)
+
+    # OSQP's infeasibility certificates on the last iterate differences (qp._certificates)
+    dx = D * (xs - xp)
+    dy = E * (ys - yp) / c
+    tiny = float(jnp.finfo(dtype).tiny) ** 0.5
+    dy = jnp.where(u_inf, jnp.where(l_inf, 0.0, jnp.minimum(dy, 0.0)), dy)
+    dy = jnp.where(l_inf & ~u_inf, jnp.maximum(dy, 0.0), dy)
+    ny = _norm(dy)
+    lf, uf = jnp.where(l_inf, 0.0, l), jnp.where(u_inf, 0.0, u)
+    support = jnp.sum(uf * jnp.maximum(dy, 0.0)) + jnp.sum(lf * jnp.minimum(dy, 0.0))
+    eps_p = s.eps_prim_inf * ny
+    pinf = (ny > tiny) & (_norm(_mtv(A, dy)) <= eps_p) & (support <= -eps_p)
+    nx = _norm(dx)
+    eps_d = s.eps_dual_inf * nx
+    Adx = _mv(A, dx)
+    row_ok = jnp.where(l_inf & u_inf, True, jnp.where(
+        u_inf, Adx >= -eps_d, jnp.where(l_inf, Adx <= eps_d, jnp.abs(Adx) <= eps_d)))
+    dinf = ((nx > tiny) & (_norm(_mv(P, dx)) <= eps_d) & (jnp.sum(q * dx) <= -eps_d)
+            & _all(row_ok))
+    status = jnp.where(~ok, qpmod.NON_FINITE, jnp.where(solved, qpmod.SOLVED, jnp.where(
+        pinf, qpmod.PRIMAL_INFEASIBLE, jnp.where(dinf, qpmod.DUAL_INFEASIBLE, qpmod.MAX_ITER))))
+    x, z, y = jnp.where(ok, x, x0), jnp.where(ok, z, z0), jnp.where(ok, y, y0)
+    prim, dual = jnp.where(ok, prim, 0.0), jnp.where(ok, dual, 0.0)
+    return x, z, y, prim, dual, status.astype(dtype), jnp.where(polished & ok, 1.0, 0.0)
+
+
+def _pack(prim, dual, status, polished, dtype):
+    i = lax.broadcasted_iota(jnp.int32, (_INFO,), 0)
+    return jnp.where(i == 0, prim, jnp.where(i == 1, dual, jnp.where(
+        i == 2, status, jnp.where(i == 3, polished, 0.0)))).astype(dtype)
+
+
+# --------------------------------------------------------------------------------------------
+# entry point
+
+
+def _pad_problem(qp: qpmod.QP, warm: qpmod.QPState | None):
+    P, q, A, l, u = (jnp.shape(v) for v in qp)
+    n, m = (q[0] if len(q) == 1 else 0), (l[0] if len(l) == 1 else 0)
+    if n == 0 or m == 0 or P != (n, n) or A != (m, n) or u != (m,):
+        raise ValueError(f"one QP per call (vmap for batches) with n, m >= 1: P (n, n), q (n,), "
+                         f"A (m, n), l, u (m,); got P {P}, q {q}, A {A}, l {l}, u {u}")
+    P, q, A, l, u = qpmod._cast(qp)
+    dtype = q.dtype
+    if warm is None:
+        warm = qpmod.QPState(jnp.zeros(n, dtype), jnp.zeros(m, dtype), jnp.zeros(m, dtype))
+    x0, z0, y0 = (jnp.asarray(v, dtype) for v in warm)
+    if x0.shape != (n,) or z0.shape != (m,) or y0.shape != (m,):
+        raise ValueError(f"warm start shapes {x0.shape}, {z0.shape}, {y0.shape} do not match "
+                         f"n = {n}, m = {m}")
+    N, M = _pow2(n), _pow2(m)
+    Pp = jnp.eye(N, dtype=dtype).at[:n, :n].set(P)
+    Ap = jnp.zeros((M, N), dtype).at[:m, :n].set(A)
+    vec = lambda v, k, fill=0.0: jnp.full(k, fill, dtype).at[:v.shape[0]].set(v)  # noqa: E731
+    args = (Pp, vec(q, N), Ap, vec(l, M, -jnp.inf), vec(u, M, jnp.inf), vec(x0, N), vec(z0, M),
+            vec(y0, M))
+    return args, n, m, dtype
+
+
+def _solve_fwd_only(settings: qpmod.ADMMSettings, impl: str, num_warps: int, qp: qpmod.QP,
+                    warm: qpmod.QPState | None) -> qpmod.QPSolution:
+    args, n, m, dtype = _pad_problem(qp, warm)
+    N, M = args[1].shape[0], args[3].shape[0]
+    body = functools.partial(_solve_padded, n=n, m=m, s=settings)
+    if impl == "xla":
+        x, z, y, prim, dual, status, polished = body(*args)
+    else:
+        from jax.experimental import pallas as pl
+
+        def kernel(P, q, A, l, u, x0, z0, y0, x_o, z_o, y_o, info_o):
+            x, z, y, *scalars = body(P[...], q[...], A[...], l[...], u[...], x0[...], z0[...],
+                                     y0[...])
+            x_o[...], z_o[...], y_o[...] = x, z, y
+            info_o[...] = _pack(*scalars, dtype)
+
+        params = {}
+        if impl == "pallas":
+            from jax.experimental.pallas import triton as plt
+
+            params = dict(compiler_params=plt.CompilerParams(num_warps=num_warps))
+        vec = lambda k: jax.ShapeDtypeStruct((k,), dtype)  # noqa: E731
+        call = pl.pallas_call(kernel, out_shape=(vec(N), vec(M), vec(M), vec(_INFO)),
+                              interpret=impl == "interpret", **params)
+        x, z, y, info = call(*args)
+        prim, dual, status, polished = info[0], info[1], info[2], info[3]
+    return qpmod.QPSolution(x[:n], z[:m], y[:m], prim, dual, status.astype(jnp.int32),
+                            polished > 0.5)
+
+
+def _fwd(settings, impl, num_warps, qp, warm):
+    sol = _solve_fwd_only(settings, impl, num_warps, qp, warm)
+    return sol, (qp, sol, warm)
+
+
+def _bwd(settings, impl, num_warps, res, g):
+    return qpmod._solve_implicit_bwd(settings, res, g)
+
+
+_solve = jax.custom_vjp(_solve_fwd_only, nondiff_argnums=(0, 1, 2))
+_solve.defvjp(_fwd, _bwd)
+
+
+_DEFAULT = qpmod.ADMMSettings()
+
+
+def solve(qp: qpmod.QP, settings: qpmod.ADMMSettings = _DEFAULT,
+          warm: qpmod.QPState | None = None, impl: str = "auto",
+          num_warps: int = _NUM_WARPS) -> qpmod.QPSolution:
+    """:func:`hqp_jax.qp.solve` as one fused kernel (same arguments, same result record).
+
+    Args:
+        qp: :class:`~hqp_jax.qp.QP`, ``P`` (n, n), ``q`` (n,), ``A`` (m, n), ``l``, ``u`` (m,):
+            one problem (``vmap`` for batches: one kernel program per problem).
+        settings: static :class:`~hqp_jax.qp.ADMMSettings` (``grad`` is ignored: implicit).
+        warm: optional :class:`~hqp_jax.qp.QPState` warm start.
+        impl: static, ``"auto"`` | ``"pallas"`` | ``"interpret"`` | ``"xla"`` (module docstring).
+        num_warps: static, Triton warps per program (``"pallas"`` only).
+
+    Returns:
+        :class:`~hqp_jax.qp.QPSolution`, unscaled, OSQP's infinity-norm residuals.
+    """
+    impl = resolve(impl)
+    if not (isinstance(num_warps, int) and num_warps >= 1):
+        raise ValueError(f"num_warps must be a positive int, got {num_warps!r}")
+    return _solve(settings, impl, num_warps, qp, warm)

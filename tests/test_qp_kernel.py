@@ -1,0 +1,157 @@
+"""Tests of hqp_jax.qp_kernel (the ADMM of hqp_jax.qp as one fused Pallas kernel).
+
+Oracles: hqp_jax.qp.solve (the same algorithm as separate XLA ops), DAQP (exact). On the CPU
+the kernel runs in Pallas's interpret mode (``impl="interpret"``) and its body as plain JAX ops
+(``impl="xla"``, the default off a GPU); the Triton lowering itself is exercised by
+``scripts/bench_qp.py --device gpu --solver kernel`` on a GPU (CI has none). Tolerances are
+stated at each assertion.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from qp_problems import small_problem
+
+from hqp_jax import qp, qp_corpus, qp_kernel, reference
+
+FIELDS = ("P", "q", "A", "l", "u")
+
+
+def _qp(p, dtype=jnp.float64):
+    return qp.QP(*(jnp.asarray(p[k], dtype) for k in FIELDS))
+
+
+@pytest.mark.timeout(400)
+def test_matches_xla_admm_on_corpus():
+    """Same statuses as hqp_jax.qp.solve on 48 corpus QPs (feasible, infeasible, unbounded;
+    27–86 rows, padded to 32–128) and on a primal infeasible one; on the solved ones x within
+    1e-6 relative of it and as close to DAQP's exact solution (1e-6)."""
+    C = qp_corpus.make_corpus(48, seed=1, kinds=qp_corpus.FEASIBLE_KINDS
+                              + qp_corpus.INFEASIBLE_KINDS)
+    s = qp.ADMMSettings()
+    ours = jax.jit(lambda Q: qp_kernel.solve(Q, s, impl="xla"))
+    xla = jax.jit(lambda Q: qp.solve(Q, s))
+    statuses = set()
+    n_solved = 0
+    for p in C:
+        a, b = xla(_qp(p)), ours(_qp(p))
+        assert int(a.status) == int(b.status), p["kind"]
+        statuses.add(int(b.status))
+        assert np.all(np.isfinite(np.asarray(b.x)))
+        if int(b.status) == qp.SOLVED:
+            n_solved += 1
+            scale = max(1.0, float(jnp.max(jnp.abs(a.x))))
+            assert float(jnp.max(jnp.abs(a.x - b.x))) <= 1e-6 * scale, p["kind"]
+            if np.linalg.eigvalsh(p["P"])[0] > 1e-8:
+                xr = reference.solve_reference(*(p[k] for k in FIELDS), solver="daqp")[0]
+                rel = lambda x, xr=xr: np.max(np.abs(np.asarray(x) - xr)) / max(1.0, np.max(
+                    np.abs(xr)))
+                assert rel(b.x) <= max(1e-6, rel(a.x) + 1e-6), (p["kind"], rel(b.x), rel(a.x))
+        assert abs(float(a.prim_res) - float(b.prim_res)) <= 1e-6 * max(1.0, float(a.prim_res))
+    assert n_solved >= 12, n_solved  # the comparison above is not vacuous
+    assert {qp.SOLVED, qp.MAX_ITER, qp.DUAL_INFEASIBLE} <= statuses, statuses
+    # x1 >= 1 and x1 <= -1: primal infeasible, flagged as such by both
+    bad = qp.QP(jnp.eye(2), jnp.array([1.0, -1.0]), jnp.array([[1.0, 0.0], [1.0, 0.0],
+                [0.0, 1.0]]), jnp.array([1.0, -jnp.inf, -1.0]), jnp.array([jnp.inf, -1.0, 1.0]))
+    assert int(ours(bad).status) == int(xla(bad).status) == qp.PRIMAL_INFEASIBLE
+
+
+@pytest.mark.timeout(300)
+def test_interpret_kernel_equals_its_body():
+    """The Pallas kernel (interpret mode, vmapped: one program per QP) computes what its body
+    computes as plain JAX ops (to 1e-8: the two are compiled differently, so they round
+    differently, and 50 iterations amplify it), on padded shapes (8 × 12 → 16 × 16,
+    15 × 30 → 16 × 32) with an equality, one-sided and free rows; and it solves them
+    (SOLVED, DAQP within 1e-6)."""
+    s = qp.ADMMSettings()
+    probs = [small_problem(0), small_problem(1)]
+    rng = np.random.default_rng(4)
+    B = rng.normal(size=(15, 15))
+    A = rng.normal(size=(30, 15))
+    x0 = rng.normal(size=15) * 0.1
+    probs.append(dict(P=B @ B.T / 15 + 0.1 * np.eye(15), q=0.3 * rng.normal(size=15), A=A,
+                      l=np.where(np.arange(30) % 7 == 0, -np.inf, A @ x0 - 1.0),
+                      u=A @ x0 + 1.0))
+    eq = np.arange(30) % 13 == 1  # two equalities; x0 is feasible
+    probs[-1]["l"][eq] = probs[-1]["u"][eq] = (A @ x0)[eq]
+    probs[-1]["u"][29] = np.inf
+    probs[-1]["l"][29] = -np.inf
+    for p in probs:
+        Q = qp.QP(*(jnp.stack([jnp.asarray(p[k])] * 2) for k in FIELDS))
+        a = jax.jit(jax.vmap(lambda Q: qp_kernel.solve(Q, s, impl="interpret")))(Q)
+        b = jax.jit(jax.vmap(lambda Q: qp_kernel.solve(Q, s, impl="xla")))(Q)
+        np.testing.assert_allclose(np.asarray(a.x), np.asarray(b.x), rtol=0, atol=1e-8)
+        np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
+        assert np.all(np.asarray(a.status) == qp.SOLVED)
+        xr = reference.solve_reference(*(p[k] for k in FIELDS), solver="daqp")[0]
+        assert np.max(np.abs(np.asarray(a.x[0]) - xr)) <= 1e-6 * max(1.0, np.max(np.abs(xr)))
+
+
+@pytest.mark.timeout(200)
+def test_vmap_warm_start_and_float32():
+    """vmap equals the single solves (1e-12); a warm start from the solution stays there
+    (1e-9); float32 has the XLA solver's float32 status and x within 1e-3 of float64."""
+    C = qp_corpus.make_corpus(4, seed=2, kinds=("rhqp_level1",))
+    Q = qp.QP(*(jnp.asarray(np.stack([p[k] for p in C])) for k in FIELDS))
+    s = qp.ADMMSettings()
+    single = jax.jit(lambda Q, w=None: qp_kernel.solve(Q, s, w))
+    batched = jax.jit(jax.vmap(lambda Q: qp_kernel.solve(Q, s)))(Q)
+    for i, p in enumerate(C):
+        one = single(_qp(p))
+        np.testing.assert_allclose(np.asarray(batched.x[i]), np.asarray(one.x), atol=1e-12)
+        assert int(batched.status[i]) == int(one.status)
+    p = small_problem()
+    sol = single(_qp(p))
+    assert int(sol.status) == qp.SOLVED
+    again = single(_qp(p), qp.warm_state(sol))
+    assert float(jnp.max(jnp.abs(again.x - sol.x))) <= 1e-9
+    s32 = jax.jit(qp_kernel.solve)(_qp(p, jnp.float32))
+    assert s32.x.dtype == jnp.float32
+    assert int(s32.status) == int(jax.jit(qp.solve)(_qp(p, jnp.float32)).status)
+    assert float(jnp.max(jnp.abs(s32.x - sol.x.astype(jnp.float32)))) <= 1e-3
+
+
+@pytest.mark.timeout(200)
+def test_non_finite_input_gradients_and_errors():
+    """NaN / inf input: NON_FINITE, the warm start (zeros) as output, finite zero gradients;
+    gradients equal hqp_jax.qp's implicit mode (1e-7 relative); bad shapes and settings raise."""
+    p = small_problem()
+    Q = _qp(p)
+    solve = jax.jit(qp_kernel.solve)
+    grad = jax.jit(jax.grad(lambda Q: jnp.sum(qp_kernel.solve(Q).x)))
+    for field, val in (("q", np.nan), ("P", np.inf), ("A", np.nan), ("l", np.nan)):
+        bad = Q._replace(**{field: getattr(Q, field).at[0].set(val)})
+        sol = solve(bad)
+        assert int(sol.status) == qp.NON_FINITE
+        assert np.all(np.asarray(sol.x) == 0.0) and float(sol.prim_res) == 0.0
+        assert all(np.all(np.isfinite(np.asarray(v))) for v in grad(bad))
+    c = jnp.asarray(np.random.default_rng(3).normal(size=8))
+    g = jax.jit(jax.grad(lambda Q: jnp.dot(qp_kernel.solve(Q).x, c)))(Q)
+    gx = jax.jit(jax.grad(lambda Q: jnp.dot(
+        qp.solve(Q, qp.ADMMSettings(grad="implicit")).x, c)))(Q)
+    for a, b in zip(g, gx, strict=True):
+        assert np.allclose(np.asarray(a), np.asarray(b), rtol=1e-7, atol=1e-7)
+    with pytest.raises(ValueError, match="one QP per call"):
+        qp_kernel.solve(qp.QP(*(jnp.stack([v, v]) for v in Q)))
+    with pytest.raises(ValueError, match="impl must be one of"):
+        qp_kernel.solve(Q, impl="cuda")
+    with pytest.raises(ValueError, match="num_warps"):
+        qp_kernel.solve(Q, num_warps=0)
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_lowers_to_one_triton_kernel_for_cuda(dtype):
+    """The batched solve lowers for a CUDA GPU (cross-platform lowering on this CPU: Pallas's
+    Triton lowering runs, the Triton compile itself needs a GPU) to exactly one Triton kernel
+    call: no per-iteration XLA ops remain outside it."""
+    B, n, m = 4, 15, 30
+    z = lambda *s: jnp.zeros(s, dtype)  # noqa: E731
+    Q = qp.QP(z(B, n, n), z(B, n), z(B, m, n), z(B, m), z(B, m))
+    fn = jax.jit(jax.vmap(lambda Q: qp_kernel.solve(Q, impl="pallas")))
+    text = fn.trace(Q).lower(lowering_platforms=("cuda",)).as_text()
+    assert text.count("__gpu$xla.gpu.triton") == 1
+    assert "while" not in text  # the iterations are inside the kernel
