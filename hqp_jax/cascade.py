@@ -58,6 +58,7 @@ from hqp_jax.tasks import TaskRows
 
 FORMULATIONS = ("rhqp", "hqp", "osf")
 REGULARIZATIONS = ("torque", "accel")
+ADMM_IMPLS = ("auto", "xla", "kernel")
 
 # Status bits of CascadeInfo.status (0 = all good).
 OK = 0
@@ -131,6 +132,12 @@ class CascadeConfig:
             rank-revealing; one Pallas kernel per level on a GPU, one C++ kernel with
             ``native``) or ``"auto"`` (default: Gram–Schmidt on a GPU or with ``native``, eigh
             elsewhere; on an H100 at 16 384 envs the cascade's 408 → 348 ns per env per step).
+        admm_impl: how ADMM levels (``qp`` / ``reg_qp`` set to ``qp.ADMMSettings``) are
+            solved: ``"xla"`` (:func:`hqp_jax.qp.solve`), ``"kernel"``
+            (:func:`hqp_jax.qp_kernel.solve`: the same algorithm as one fused Pallas kernel on
+            a GPU, its plain-JAX form elsewhere; implicit gradients) or ``"auto"`` (default:
+            the kernel on a GPU where the settings ask for implicit gradients, ``"xla"``
+            otherwise, so an unrolled derivative stays unrolled).
         rank_tol: threshold on the squared singular values of the row-normalized pinned rows
             (eigh: eigenvalues of their Gram matrix relative to max(1, the largest);
             Gram–Schmidt: the pivot residuals²) below which a direction counts as free.
@@ -162,6 +169,7 @@ class CascadeConfig:
     held_capacity: int | None = None
     kkt: str = "auto"
     null_space: str = "auto"
+    admm_impl: str = "auto"
     rank_tol: float = 1e-13
     freeze_tol: float = 1e-7
     active_tol: float = 1e-6
@@ -201,6 +209,8 @@ class CascadeConfig:
         if self.null_space not in nullspace.METHODS:
             raise ValueError(f"null_space must be one of {nullspace.METHODS}, "
                              f"got {self.null_space!r}")
+        if self.admm_impl not in ADMM_IMPLS:
+            raise ValueError(f"admm_impl must be one of {ADMM_IMPLS}, got {self.admm_impl!r}")
         if not self.fallback and not self.fast_path_everywhere:
             raise ValueError("fallback=False needs warm_active_set=True and interior-point "
                              "settings for every level (it drops the interior point's fallback "
@@ -373,9 +383,23 @@ class _FastPath(NamedTuple):
     native: bool = False
     held_capacity: int | None = None
     kkt: str = "lu"
+    admm: str = "auto"
 
 
 _PLAIN = _FastPath()
+
+
+def _admm_solve(impl: str, problem: qpsolve.QP, settings: qpsolve.ADMMSettings,
+                warm: qpsolve.QPState) -> qpsolve.QPSolution:
+    """An ADMM level: :func:`hqp_jax.qp.solve` or the fused kernel (``CascadeConfig.admm_impl``)."""
+    if impl == "auto":
+        gpu = jax.default_backend() == "gpu"
+        impl = "kernel" if gpu and settings.grad == "implicit" else "xla"
+    if impl == "kernel":
+        from hqp_jax import qp_kernel
+
+        return qp_kernel.solve(problem, settings, warm)
+    return qpsolve.solve(problem, settings, warm)
 
 
 def _reduced_solve(P, q, C, lo, hi, x0, Z, warm_x, warm_y, settings, eq_rows=(), fast=False,
@@ -418,7 +442,7 @@ def _reduced_solve(P, q, C, lo, hi, x0, Z, warm_x, warm_y, settings, eq_rows=(),
             sol = _warm_level_solve(settings, eq_rows, batch, problem, warm, warm_y, z_prev)
     else:
         warm = qpsolve.QPState(x=z_prev, z=jnp.clip(Az @ z_prev, lz, uz), y=warm_y)
-        sol = qpsolve.solve(problem, settings, warm)
+        sol = _admm_solve(batch.admm, problem, settings, warm)
     return x0 + Z @ sol.x, sol
 
 
@@ -655,7 +679,7 @@ def _hierarchy(config, terms, levels, bounds, state, L, Minv):
     eq_mask = jnp.asarray(lay.rows_eq)
     eq_rows = tuple(i for i, e in enumerate(lay.rows_eq) if e)
     batch = _FastPath(config.batch_axis, config.fallback_capacity, config.fallback,
-                      config.native, config.held_capacity, config.kkt)
+                      config.native, config.held_capacity, config.kkt, config.admm_impl)
     # hqp's dynamics rows are equality rows of level 1 only; below, they join the pins like
     # every achieved task value, so their rank in the reduced space is decided by the same
     # null-space threshold as in rhqp. Kept as equality rows there, they became numerically

@@ -44,6 +44,10 @@ def parse_args(argv=None):
                    help="level QP solver (cascade.CascadeConfig.qp)")
     p.add_argument("--ipm-iters", type=int, default=None, help="interior-point iterations")
     p.add_argument("--admm-iters", type=int, default=None, help="ADMM iterations")
+    p.add_argument("--admm-impl", default="auto", choices=("auto", "xla", "kernel"),
+                   help="CascadeConfig.admm_impl of --solver admm (auto: the fused Pallas "
+                        "kernel on a GPU, as --solver admm's settings ask for implicit "
+                        "gradients)")
     p.add_argument("--no-warm-active-set", action="store_true",
                    help="CascadeConfig(warm_active_set=False): no active-set fast path (under "
                         "vmap lax.cond runs both branches)")
@@ -109,8 +113,8 @@ def main(argv=None) -> int:
     if a.solver == "ipm":
         solver = ipm.IPMSettings() if a.ipm_iters is None else ipm.IPMSettings(iters=a.ipm_iters)
     else:
-        solver = qp.ADMMSettings() if a.admm_iters is None else qp.ADMMSettings(
-            iters=a.admm_iters)
+        solver = qp.ADMMSettings(grad="implicit") if a.admm_iters is None else qp.ADMMSettings(
+            iters=a.admm_iters, grad="implicit")  # the benchmark takes no derivative
     fallback_kw = ({} if a.fallback_capacity is None
                    else {"fallback_capacity": a.fallback_capacity})
     ctrl = controller.paper_controller(robot, a.formulation, qp=solver,
@@ -118,7 +122,8 @@ def main(argv=None) -> int:
                                        batch_axis=None if a.no_compact else sim.BATCH_AXIS,
                                        held_capacity=a.held_capacity, kkt=a.kkt,
                                        fallback=not a.no_fallback, **fallback_kw,
-                                       null_space=a.null_space, native=a.native)
+                                       null_space=a.null_space, native=a.native,
+                                       admm_impl=a.admm_impl)
     ref = sim.home_tracking(ctrl, mx)
     act = np.asarray(robot.act_dof)
     gear = np.asarray(robot.gear)

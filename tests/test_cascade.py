@@ -408,6 +408,34 @@ def test_config_validation():
         cascade.CascadeConfig(kkt="cholesky")
     with pytest.raises(ValueError, match="null_space must be one of"):
         cascade.CascadeConfig(null_space="svd")
+    with pytest.raises(ValueError, match="admm_impl must be one of"):
+        cascade.CascadeConfig(admm_impl="pallas")
+
+
+@pytest.mark.timeout(600)
+def test_admm_levels_through_the_fused_kernel_equal_xla(states):
+    """ADMM levels (``qp.ADMMSettings``) solved by hqp_jax.qp_kernel (``admm_impl="kernel"``:
+    its plain-JAX form on this CPU, the same arithmetic as the GPU kernel) give the torques of
+    hqp_jax.qp.solve (``"xla"``) to 1e-6 relative where the statuses agree, on 8 states with
+    active bounds."""
+    from hqp_jax import qp
+
+    s = qp.ADMMSettings(grad="implicit")
+    ctrls = {impl: config("rhqp", qp=s, admm_impl=impl) for impl in ("kernel", "xla")}
+    terms = jax.tree.map(lambda a: a[:8], states)
+    params = random_params(ctrls["xla"], terms, seed=11)
+    out = {impl: batched(c)(terms, params) for impl, c in ctrls.items()}
+    tk, tx = out["kernel"][0], out["xla"][0]
+    sk, sx = out["kernel"][1].status, out["xla"][1].status
+    same = sk == sx
+    # Where they differ, only because a polish round was accepted in one and not in the
+    # other (round-off of Cholesky vs sweep factors on ρ_p-penalized systems), the kernel
+    # must be the one that solved: measured, 1 of 8 (XLA's level 1 at 3.9e-3 primal
+    # residual, MAX_ITER; the kernel's 6e-14, SOLVED).
+    assert np.all(same | (sk == cascade.OK)), (sk, sx)
+    assert np.sum(same) >= 6, (sk, sx)
+    scale = np.maximum(1.0, np.max(np.abs(tx), axis=1))
+    assert np.max((np.max(np.abs(tk - tx), axis=1) / scale)[same]) <= 1e-6
 
 
 @background.job("f32_accuracy")
