@@ -98,8 +98,8 @@ def _mtv(A, y):
     return jnp.sum(A * y[:, None], axis=0)
 
 
-def _gram(A, w):
-    """``Aᵀ diag(w) A`` (c, c), one column per loop step."""
+def _gram(A, w, n):
+    """``Aᵀ diag(w) A`` (c, c), one column per loop step; columns ≥ ``n`` (padding) left 0."""
     r, c = A.shape
     colsA = lax.broadcasted_iota(jnp.int32, (r, c), 1)
     cols = lax.broadcasted_iota(jnp.int32, (c, c), 1)
@@ -108,7 +108,7 @@ def _gram(A, w):
         aj = jnp.sum(jnp.where(colsA == j, A, 0.0), axis=1)  # A[:, j]
         return jnp.where(cols == j, _mtv(A, w * aj)[:, None], G)
 
-    return lax.fori_loop(0, c, body, jnp.zeros((c, c), A.dtype))
+    return lax.fori_loop(0, n, body, jnp.zeros((c, c), A.dtype))
 
 
 def _clip_scale(s):
@@ -214,7 +214,7 @@ def _solve_padded(P, q, A, l, u, x0, z0, y0, *, n: int, m: int, s: qpmod.ADMMSet
     eq = (l == u) & ~l_inf & ~u_inf
     rho = jnp.where(l_inf & u_inf, s.rho_min,
                     jnp.where(eq, s.rho * s.rho_eq_scale, s.rho)).astype(dtype)
-    Kinv = _inverse(Ps + jnp.where(eye, s.sigma, 0.0) + _gram(As, rho), n, eye, pad2)
+    Kinv = _inverse(Ps + jnp.where(eye, s.sigma, 0.0) + _gram(As, rho, n), n, eye, pad2)
 
     def step(x, z, y):
         xt = _mv(Kinv, s.sigma * x - qs + _mtv(As, rho * z - y))
@@ -260,7 +260,7 @@ def _solve_padded(P, q, A, l, u, x0, z0, y0, *, n: int, m: int, s: qpmod.ADMMSet
             # a Cholesky solve, not an inverse: the penalty ρ_p makes K_p ill-conditioned
             # (~ρ_p/δ), benignly so for triangular solves but not for an explicit inverse,
             # whose error in A~x then returns ρ_p-amplified in y (measured: rejected polishes)
-            Lp = _cholesky(Ps + jnp.where(eye, delta, 0.0) + _gram(As, prho * act), n, eye,
+            Lp = _cholesky(Ps + jnp.where(eye, delta, 0.0) + _gram(As, prho * act, n), n, eye,
                            pad2)
             rhs0 = prho * _mtv(Aw, b) - qs
 
