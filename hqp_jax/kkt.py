@@ -44,7 +44,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-METHODS = ("auto", "lu", "sweep")
+METHODS = ("auto", "lu", "sweep", "fused")  # "fused": the whole active-set step in one
+# kernel (hqp_jax.active_set_kernel, dispatched by hqp_jax.qp.active_set_solve), not a solve here
 
 
 def resolve(method: str) -> str:
@@ -73,6 +74,9 @@ def solve(K0: jax.Array, reg: jax.Array, rhs: jax.Array, pull: jax.Array, refine
         w: (N,).
     """
     method = resolve(method)
+    if method == "fused":
+        raise ValueError("kkt method 'fused' is the whole active-set step: call "
+                         "hqp_jax.qp.active_set_solve(..., kkt_method='fused')")
     if method == "lu":
         lu = jax.scipy.linalg.lu_factor(K0 + jnp.diag(reg))
         w = jax.scipy.linalg.lu_solve(lu, rhs + pull)

@@ -669,12 +669,19 @@ def active_set_solve(
             a GPU the smaller factorization is most of the fast path's cost.
         kkt_method: static; how the regularized KKT system is solved, ``"lu"`` (pivoted LU)
             or ``"sweep"`` (explicit inverse, one Pallas kernel on a GPU) or ``"auto"``
-            (see :mod:`hqp_jax.kkt`). Forward only for ``"sweep"`` on a GPU.
+            (see :mod:`hqp_jax.kkt`), or ``"fused"``: the whole step — gather, assembly,
+            sweep solve, scatter, certificate — as one Pallas kernel on a GPU
+            (:mod:`hqp_jax.active_set_kernel`; the ``"sweep"`` arithmetic, its plain-JAX
+            form elsewhere). Forward only for ``"sweep"`` on a GPU and for ``"fused"``.
 
     Returns:
         (x, y, certified): the candidate, its multipliers (OSQP sign convention) and whether
         it is a KKT point of the full problem.
     """
+    if kkt_method == "fused":
+        from hqp_jax import active_set_kernel
+
+        return active_set_kernel.solve(qp, lower, upper, refine, delta, x_ref, capacity)
     P, q, A, l, u = _cast(qp)
     n = q.shape[0]
     dtype = q.dtype

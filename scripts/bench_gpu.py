@@ -63,7 +63,7 @@ def parse_args(argv=None):
     p.add_argument("--held-capacity", type=int, default=None,
                    help="CascadeConfig.held_capacity: bound rows in the fast path's KKT "
                         "(default: the decision dimension)")
-    p.add_argument("--kkt", default="auto", choices=("lu", "sweep", "auto"),
+    p.add_argument("--kkt", default="auto", choices=("lu", "sweep", "fused", "auto"),
                    help="CascadeConfig.kkt: the fast path's KKT solve (hqp_jax.kkt)")
     p.add_argument("--null-space", default="auto", choices=("eigh", "gram_schmidt", "auto"),
                    help="CascadeConfig.null_space: the pinned rows' null spaces "

@@ -12,11 +12,11 @@ and timed as the median of ``--repeats`` calls after a warm-up call:
   (``ipm`` = default interior point 50 it. + warm active set, ``ipm-compact`` = the same with
   the interior point only for the envs whose warm active set failed, ``ipm-nowarm``,
   ``ipmN-nowarm`` = N iterations, ``admm``, ``admmN``, ``osf``; a ``-capK`` suffix sets
-  ``CascadeConfig.held_capacity = K``, ``-cap99`` keeps every row, ``-sweep`` / ``-lu`` set
-  ``kkt``, ``-gs`` / ``-eigh`` set ``null_space`` to ``"gram_schmidt"`` / ``"eigh"``; unset,
-  both are ``"auto"``), ``hqp`` variants with an ``hqp:`` prefix; each controls the same states
-  twice (a cold step, then timed: the step warm-started from the cold step's state, as in a
-  rollout);
+  ``CascadeConfig.held_capacity = K``, ``-cap99`` keeps every row, ``-sweep`` / ``-lu`` /
+  ``-fused`` set ``kkt``, ``-gs`` / ``-eigh`` set ``null_space`` to ``"gram_schmidt"`` /
+  ``"eigh"``; unset, both are ``"auto"``), ``hqp`` variants with an ``hqp:`` prefix; each
+  controls the same states twice (a cold step, then timed: the step warm-started from the
+  cold step's state, as in a rollout);
 * kernels at the level-QP sizes: the null space of a level's pins (57 × 15 rows,
   ``nullspace.null_basis`` by ``eigh`` and by Gram–Schmidt), ``eigh``, ``cholesky``,
   ``cho_solve``, ``lu_solve`` of 15×15 and 45×45 (the fast path's KKT) matrices, and one
@@ -71,7 +71,8 @@ def config_of(variant: str) -> tuple[str, dict]:
     warm = "nowarm" not in flags
     compact = "compact" in flags
     caps = [int(f[3:]) for f in flags if f.startswith("cap") and f[3:].isdigit()]
-    if set(flags) - {"nowarm", "compact", "sweep", "lu", "gs", "eigh"} - {f"cap{c}" for c in caps}:
+    if set(flags) - {"nowarm", "compact", "sweep", "lu", "fused", "gs", "eigh"} - {
+            f"cap{c}" for c in caps}:
         raise SystemExit(f"unknown variant {variant!r}")
     if base.startswith("ipm"):
         it = int(base[3:]) if base[3:] else None
@@ -85,7 +86,8 @@ def config_of(variant: str) -> tuple[str, dict]:
     if caps:
         kw["held_capacity"] = caps[-1]
     for flag, key, value in (("sweep", "kkt", "sweep"), ("lu", "kkt", "lu"),
-                             ("gs", "null_space", "gram_schmidt"), ("eigh", "null_space", "eigh")):
+                             ("fused", "kkt", "fused"), ("gs", "null_space", "gram_schmidt"),
+                             ("eigh", "null_space", "eigh")):
         if flag in flags:
             kw[key] = value
     return formulation, kw
@@ -219,7 +221,8 @@ def main(argv=None) -> int:
         lo = -jnp.ones((B, m), dtype)
         problem = qpmod.QP(P=P, q=q, A=A, l=lo, u=-lo)
         lower = jnp.zeros((B, m), bool).at[:, :3].set(True)  # 3 held rows
-        for cap, meth in ((None, "lu"), (15, "lu"), (8, "lu"), (15, "sweep"), (8, "sweep")):
+        for cap, meth in ((None, "lu"), (15, "lu"), (8, "lu"), (15, "sweep"), (8, "sweep"),
+                          (15, "fused")):
             name = f"active_set level QP (capacity {cap or m}, {meth})"
             try:
                 timeit(name, jax.vmap(lambda pr, lo, c=cap, k=meth: qpmod.active_set_solve(
@@ -230,13 +233,16 @@ def main(argv=None) -> int:
         try:
             both = [jax.jit(jax.vmap(lambda pr, lo, k=k: qpmod.active_set_solve(
                 pr, lo, jnp.zeros_like(lo), capacity=15, kkt_method=k)))(problem, lower)
-                for k in ("lu", "sweep")]
-            (xl, _, okl), (xs, _, oks) = both
+                for k in ("lu", "sweep", "fused")]
+            (xl, _, okl), (xs, _, oks), (xf, _, okf) = both
             scale = 1.0 + jnp.max(jnp.abs(xl), axis=1)
             out["kkt_agreement"] = dict(
                 same_certificate=float(jnp.mean(okl == oks)), certified_lu=float(jnp.mean(okl)),
                 max_x_diff_rel=float(jnp.max(jnp.abs(xl - xs).max(axis=1) / scale)),
-                median_x_diff_rel=float(jnp.median(jnp.abs(xl - xs).max(axis=1) / scale)))
+                median_x_diff_rel=float(jnp.median(jnp.abs(xl - xs).max(axis=1) / scale)),
+                fused_same_certificate_as_sweep=float(jnp.mean(okf == oks)),
+                fused_max_x_diff_rel_to_sweep=float(jnp.max(jnp.abs(xf - xs).max(axis=1)
+                                                            / scale)))
             print(f"[profile] kkt lu vs sweep: {out['kkt_agreement']}", flush=True)
         except Exception as e:  # noqa: BLE001
             failed("kkt_agreement", e)
