@@ -27,36 +27,49 @@ def _qp(p, dtype=jnp.float64):
 @pytest.mark.timeout(400)
 def test_matches_xla_admm_on_corpus():
     """Same statuses as hqp_jax.qp.solve on 48 corpus QPs (feasible, infeasible, unbounded;
-    27–86 rows, padded to 32–128) and on a primal infeasible one; on the solved ones x within
-    1e-6 relative of it and as close to DAQP's exact solution (1e-6)."""
+    15–45 variables, 21–86 rows, each padded to 45 × 86 with qp_corpus.pad, which keeps its
+    solution: one compiled batch per solver; the kernel pads again, to 64 × 128) and on a
+    primal infeasible one; on the solved ones x as close to DAQP's exact solution as XLA's
+    (+1e-6 relative) where P is definite, P x and the objective within 1e-6 relative of XLA's
+    where it is singular (non-unique minimizer)."""
     C = qp_corpus.make_corpus(48, seed=1, kinds=qp_corpus.FEASIBLE_KINDS
                               + qp_corpus.INFEASIBLE_KINDS)
+    n, m = (max(p[k].shape[0] for p in C) for k in ("q", "l"))
+    padded = [qp_corpus.pad(p, n, m) for p in C]
+    Q = qp.QP(*(jnp.asarray(np.stack([p[k] for p in padded])) for k in FIELDS))
     s = qp.ADMMSettings()
-    ours = jax.jit(lambda Q: qp_kernel.solve(Q, s, impl="xla"))
-    xla = jax.jit(lambda Q: qp.solve(Q, s))
-    statuses = set()
+    ours = jax.jit(jax.vmap(lambda Q: qp_kernel.solve(Q, s, impl="xla")))
+    xla = jax.jit(jax.vmap(lambda Q: qp.solve(Q, s)))
+    a, b = xla(Q), ours(Q)
+    np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
+    assert np.all(np.isfinite(np.asarray(b.x)))
+    statuses = set(np.asarray(b.status).tolist())
     n_solved = 0
-    for p in C:
-        a, b = xla(_qp(p)), ours(_qp(p))
-        assert int(a.status) == int(b.status), p["kind"]
-        statuses.add(int(b.status))
-        assert np.all(np.isfinite(np.asarray(b.x)))
-        if int(b.status) == qp.SOLVED:
+    for i, p in enumerate(C):
+        k = p["q"].shape[0]
+        xa, xb = np.asarray(a.x[i, :k]), np.asarray(b.x[i, :k])
+        if int(b.status[i]) == qp.SOLVED:
             n_solved += 1
-            scale = max(1.0, float(jnp.max(jnp.abs(a.x))))
-            assert float(jnp.max(jnp.abs(a.x - b.x))) <= 1e-6 * scale, p["kind"]
-            if np.linalg.eigvalsh(p["P"])[0] > 1e-8:
-                xr = reference.solve_reference(*(p[k] for k in FIELDS), solver="daqp")[0]
-                rel = lambda x, xr=xr: np.max(np.abs(np.asarray(x) - xr)) / max(1.0, np.max(
-                    np.abs(xr)))
-                assert rel(b.x) <= max(1e-6, rel(a.x) + 1e-6), (p["kind"], rel(b.x), rel(a.x))
-        assert abs(float(a.prim_res) - float(b.prim_res)) <= 1e-6 * max(1.0, float(a.prim_res))
+            P = p["P"]
+            if np.linalg.eigvalsh(P)[0] > 1e-8:
+                # unique minimizer: SOLVED bounds the residuals, not |x − x*| (these levels are
+                # ill-conditioned: one lands 3.7e-6 from DAQP's x with XLA, 2.8e-6 with the
+                # kernel), so x must be as close to DAQP's as XLA's, or within 1e-6 of it
+                xr = reference.solve_reference(*(p[f] for f in FIELDS), solver="daqp")[0]
+                rel = lambda x, xr=xr: np.max(np.abs(x - xr)) / max(1.0, np.max(np.abs(xr)))
+                assert rel(xb) <= max(1e-6, rel(xa) + 1e-6), (p["kind"], rel(xb), rel(xa))
+            else:  # P singular (pinned level forms): what every minimizer shares, P x and f
+                f = lambda x, P=P, q=p["q"]: 0.5 * x @ P @ x + q @ x  # noqa: E731
+                assert np.max(np.abs(P @ (xa - xb))) <= 1e-6 * max(1.0, np.max(np.abs(P @ xa)))
+                assert abs(f(xa) - f(xb)) <= 1e-6 * max(1.0, abs(f(xa))), p["kind"]
+        pa, pb = float(a.prim_res[i]), float(b.prim_res[i])
+        assert abs(pa - pb) <= 1e-6 * max(1.0, pa)
     assert n_solved >= 12, n_solved  # the comparison above is not vacuous
     assert {qp.SOLVED, qp.MAX_ITER, qp.DUAL_INFEASIBLE} <= statuses, statuses
     # x1 >= 1 and x1 <= -1: primal infeasible, flagged as such by both
     bad = qp.QP(jnp.eye(2), jnp.array([1.0, -1.0]), jnp.array([[1.0, 0.0], [1.0, 0.0],
                 [0.0, 1.0]]), jnp.array([1.0, -jnp.inf, -1.0]), jnp.array([jnp.inf, -1.0, 1.0]))
-    assert int(ours(bad).status) == int(xla(bad).status) == qp.PRIMAL_INFEASIBLE
+    assert int(qp_kernel.solve(bad).status) == int(qp.solve(bad).status) == qp.PRIMAL_INFEASIBLE
 
 
 @pytest.mark.timeout(300)
