@@ -31,32 +31,47 @@ def _qp(p, dtype=jnp.float64):
     return qp.QP(*(jnp.asarray(p[k], dtype) for k in FIELDS))
 
 
+def _padded_batch(C):
+    """The corpus QPs padded to one shape (qp_corpus.pad keeps each solution), stacked: one
+    compiled batch per solver instead of one compile per shape."""
+    n, m = (max(p[k].shape[0] for p in C) for k in ("q", "l"))
+    padded = [qp_corpus.pad(p, n, m) for p in C]
+    return qp.QP(*(jnp.asarray(np.stack([p[k] for p in padded])) for k in FIELDS))
+
+
 @pytest.mark.timeout(300)
 def test_matches_xla_admm_on_corpus():
-    """Same statuses as hqp_jax.qp.solve on 48 corpus QPs (feasible, infeasible, unbounded);
-    on the solved ones x within 1e-6 relative of it, and as close to DAQP's exact solution."""
+    """Same statuses as hqp_jax.qp.solve on 48 corpus QPs (feasible, infeasible, unbounded;
+    padded to one shape, solutions unchanged); on the solved ones x as close to DAQP's exact
+    solution as the XLA solver's (+1e-6 relative) where P is definite, P x and the objective
+    within 1e-6 relative of it where P is singular (non-unique minimizer)."""
     C = qp_corpus.make_corpus(48, seed=1, kinds=qp_corpus.FEASIBLE_KINDS
                               + qp_corpus.INFEASIBLE_KINDS)
+    Q = _padded_batch(C)
     s = qp.ADMMSettings()
-    ours = jax.jit(lambda Q: native.solve(Q, s))
-    xla = jax.jit(lambda Q: qp.solve(Q, s))
+    a = jax.jit(jax.vmap(lambda Q: qp.solve(Q, s)))(Q)
+    b = jax.jit(jax.vmap(lambda Q: native.solve(Q, s)))(Q)
+    np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
+    assert np.all(np.isfinite(np.asarray(b.x)))
     n_solved = 0
-    for p in C:
-        a, b = xla(_qp(p)), ours(_qp(p))
-        assert int(a.status) == int(b.status), p["kind"]
-        assert np.all(np.isfinite(np.asarray(b.x)))
-        if int(b.status) == qp.SOLVED:
+    for i, p in enumerate(C):
+        k = p["q"].shape[0]
+        xa, xb = np.asarray(a.x[i, :k]), np.asarray(b.x[i, :k])
+        if int(b.status[i]) == qp.SOLVED:
             n_solved += 1
-            scale = max(1.0, float(jnp.max(jnp.abs(a.x))))
-            assert float(jnp.max(jnp.abs(a.x - b.x))) <= 1e-6 * scale, p["kind"]
-            if np.linalg.eigvalsh(p["P"])[0] > 1e-8:  # unique solution: compare x itself
-                xr = reference.solve_reference(*(p[k] for k in FIELDS), solver="daqp")[0]
-                rel = lambda x, xr=xr: np.max(np.abs(np.asarray(x) - xr)) / max(1.0, np.max(
-                    np.abs(xr)))
+            P = p["P"]
+            if np.linalg.eigvalsh(P)[0] > 1e-8:
                 # SOLVED bounds the residuals, not |x - x*| (ill-conditioned levels): as close
                 # to the exact solution as the XLA solver, or within 1e-6
-                assert rel(b.x) <= max(1e-6, rel(a.x) + 1e-6), (p["kind"], rel(b.x), rel(a.x))
-        assert abs(float(a.prim_res) - float(b.prim_res)) <= 1e-6 * max(1.0, float(a.prim_res))
+                xr = reference.solve_reference(*(p[f] for f in FIELDS), solver="daqp")[0]
+                rel = lambda x, xr=xr: np.max(np.abs(x - xr)) / max(1.0, np.max(np.abs(xr)))
+                assert rel(xb) <= max(1e-6, rel(xa) + 1e-6), (p["kind"], rel(xb), rel(xa))
+            else:
+                f = lambda x, P=P, q=p["q"]: 0.5 * x @ P @ x + q @ x  # noqa: E731
+                assert np.max(np.abs(P @ (xa - xb))) <= 1e-6 * max(1.0, np.max(np.abs(P @ xa)))
+                assert abs(f(xa) - f(xb)) <= 1e-6 * max(1.0, abs(f(xa))), p["kind"]
+        pa, pb = float(a.prim_res[i]), float(b.prim_res[i])
+        assert abs(pa - pb) <= 1e-6 * max(1.0, pa)
     assert n_solved >= 12, n_solved  # the comparison above is not vacuous
 
 
@@ -178,36 +193,38 @@ def test_bench_qp_native_smoke(tmp_path):
 
 @pytest.mark.timeout(300)
 def test_active_set_solve_matches_xla():
-    """native.active_set_solve vs hqp_jax.qp.active_set_solve on 36 corpus QPs, with the
-    active set read off an ADMM solution (mostly right) and an empty guess (mostly wrong): the
-    same certificate on every guess; where certified, the same objective (1e-9 relative), the
-    same P x (1e-7: x itself may move along P's null space, where only the 1e-10
-    regularization pins it) and feasible."""
+    """native.active_set_solve vs hqp_jax.qp.active_set_solve on 36 corpus QPs (padded to one
+    shape, solutions unchanged), with the active set read off an ADMM solution (mostly right)
+    and an empty guess (mostly wrong): the same certificate on every guess; where certified,
+    the same objective (1e-9 relative), the same P x (1e-7: x itself may move along P's null
+    space, where only the 1e-10 regularization pins it) and feasible."""
     C = qp_corpus.make_corpus(36, seed=4)
+    Q = _padded_batch(C)
     s = qp.ADMMSettings(iters=200)
-    admm = jax.jit(lambda Q: qp.solve(Q, s))
-    xla = jax.jit(lambda Q, lo, up, xr: qp.active_set_solve(Q, lo, up, x_ref=xr))
-    ours = jax.jit(lambda Q, lo, up, xr: native.active_set_solve(Q, lo, up, x_ref=xr))
+    sol = jax.jit(jax.vmap(lambda Q: qp.solve(Q, s)))(Q)
+    xla = jax.jit(jax.vmap(lambda Q, lo, up, xr: qp.active_set_solve(Q, lo, up, x_ref=xr)))
+    ours = jax.jit(jax.vmap(lambda Q, lo, up, xr: native.active_set_solve(Q, lo, up,
+                                                                          x_ref=xr)))
+    thr = 1e-9 * (1.0 + jnp.max(jnp.abs(sol.y), axis=1, keepdims=True))
+    none = jnp.zeros_like(sol.y, bool)
+    xr = sol.x + 0.01
     n_cert = n_fail = 0
-    for p in C:
-        Q = _qp(p)
-        sol = admm(Q)
-        thr = 1e-9 * (1.0 + float(jnp.max(jnp.abs(sol.y))))
-        none = jnp.zeros_like(sol.y, bool)
-        for lo, up in ((sol.y < -thr, sol.y > thr), (none, none)):
-            xr = sol.x + 0.01
-            xa, ya, oka = xla(Q, lo, up, xr)
-            xb, yb, okb = ours(Q, lo, up, xr)
-            assert bool(oka) == bool(okb), p["kind"]
-            if not bool(okb):
+    for lo, up in ((sol.y < -thr, sol.y > thr), (none, none)):
+        (XA, _, OKA), (XB, _, OKB) = xla(Q, lo, up, xr), ours(Q, lo, up, xr)
+        np.testing.assert_array_equal(np.asarray(OKA), np.asarray(OKB))
+        for i, p in enumerate(C):
+            if not bool(OKB[i]):
                 n_fail += 1
                 continue
             n_cert += 1
-            f = lambda x: float(0.5 * x @ Q.P @ x + Q.q @ x)
+            k = p["q"].shape[0]
+            xa, xb = np.asarray(XA[i, :k]), np.asarray(XB[i, :k])
+            P, q = p["P"], p["q"]
+            f = lambda x, P=P, q=q: float(0.5 * x @ P @ x + q @ x)  # noqa: E731
             assert abs(f(xa) - f(xb)) <= 1e-9 * (1.0 + abs(f(xa))), p["kind"]
-            px = float(jnp.max(jnp.abs(Q.P @ (xa - xb))))
-            assert px <= 1e-7 * (1.0 + float(jnp.max(jnp.abs(Q.P @ xa)))), (p["kind"], px)
-            Ax = np.asarray(Q.A @ xb)
+            px = float(np.max(np.abs(P @ (xa - xb))))
+            assert px <= 1e-7 * (1.0 + float(np.max(np.abs(P @ xa)))), (p["kind"], px)
+            Ax = p["A"] @ xb
             assert np.all(Ax >= p["l"] - 1e-7 * (1 + np.abs(p["l"])))
             assert np.all(Ax <= p["u"] + 1e-7 * (1 + np.abs(p["u"])))
     assert n_cert >= 12 and n_fail >= 3, (n_cert, n_fail)
