@@ -14,9 +14,10 @@ and timed as the median of ``--repeats`` calls after a warm-up call:
   ``ipmN-nowarm`` = N iterations, ``admm``, ``admmN``, ``osf``; a ``-capK`` suffix sets
   ``CascadeConfig.held_capacity = K``, ``-cap99`` keeps every row, ``-sweep`` / ``-lu`` /
   ``-fused`` set ``kkt``, ``-gs`` / ``-eigh`` set ``null_space`` to ``"gram_schmidt"`` /
-  ``"eigh"``; unset, both are ``"auto"``), ``hqp`` variants with an ``hqp:`` prefix; each
-  controls the same states twice (a cold step, then timed: the step warm-started from the
-  cold step's state, as in a rollout);
+  ``"eigh"``; unset, both are ``"auto"``; ADMM variants run their levels through the fused
+  kernel on a GPU, ``-xla`` through ``hqp_jax.qp.solve``), ``hqp`` variants with an ``hqp:``
+  prefix; each controls the same states twice (a cold step, then timed: the step
+  warm-started from the cold step's state, as in a rollout);
 * kernels at the level-QP sizes: the null space of a level's pins (57 × 15 rows,
   ``nullspace.null_basis`` by ``eigh`` and by Gram–Schmidt), ``eigh``, ``cholesky``,
   ``cho_solve``, ``lu_solve`` of 15×15 and 45×45 (the fast path's KKT) matrices, and one
@@ -71,7 +72,7 @@ def config_of(variant: str) -> tuple[str, dict]:
     warm = "nowarm" not in flags
     compact = "compact" in flags
     caps = [int(f[3:]) for f in flags if f.startswith("cap") and f[3:].isdigit()]
-    if set(flags) - {"nowarm", "compact", "sweep", "lu", "fused", "gs", "eigh"} - {
+    if set(flags) - {"nowarm", "compact", "sweep", "lu", "fused", "gs", "eigh", "xla"} - {
             f"cap{c}" for c in caps}:
         raise SystemExit(f"unknown variant {variant!r}")
     if base.startswith("ipm"):
@@ -79,12 +80,16 @@ def config_of(variant: str) -> tuple[str, dict]:
         solver = ipm.IPMSettings() if it is None else ipm.IPMSettings(iters=it)
     elif base.startswith("admm"):
         it = int(base[4:]) if base[4:] else None
-        solver = qp.ADMMSettings() if it is None else qp.ADMMSettings(iters=it)
+        # implicit gradients (none are taken here): on a GPU the levels then run through the
+        # fused kernel (CascadeConfig.admm_impl="auto"; "-xla" keeps hqp_jax.qp.solve)
+        solver = qp.ADMMSettings(grad="implicit", **({} if it is None else dict(iters=it)))
     else:
         raise SystemExit(f"unknown variant {variant!r}")
     kw = dict(qp=solver, warm_active_set=warm, batch_axis=sim.BATCH_AXIS if compact else None)
     if caps:
         kw["held_capacity"] = caps[-1]
+    if "xla" in flags:
+        kw["admm_impl"] = "xla"
     for flag, key, value in (("sweep", "kkt", "sweep"), ("lu", "kkt", "lu"),
                              ("fused", "kkt", "fused"), ("gs", "null_space", "gram_schmidt"),
                              ("eigh", "null_space", "eigh")):
