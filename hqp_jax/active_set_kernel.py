@@ -24,9 +24,9 @@ Same arguments, results ``(x, y, certified)`` and certificate as
 round-off: sums are reduced in a different order). Forward only, like the sweep kernel: the
 cascade differentiates its level solves through their own implicit VJP.
 
-``impl``: ``"pallas"`` (GPU), ``"interpret"`` (the kernel in Pallas's interpret mode, any
-backend: what the CPU tests run), ``"xla"`` (its body as plain JAX ops), ``"auto"``
-(``"pallas"`` on a GPU, ``"xla"`` elsewhere).
+``impl``: as :mod:`hqp_jax.qp_kernel`'s — ``"pallas"`` (GPU), ``"interpret"`` (the kernel in
+Pallas's interpret mode, any backend: what the CPU tests run), ``"xla"`` (its body as plain
+JAX ops), ``"auto"`` (``"pallas"`` on a GPU, ``"xla"`` elsewhere).
 """
 
 from __future__ import annotations
@@ -39,24 +39,11 @@ from jax import lax
 
 from hqp_jax import kkt
 from hqp_jax import qp as qpmod
+from hqp_jax.qp_kernel import IMPLS, resolve
 
 __all__ = ["IMPLS", "resolve", "solve"]
 
-IMPLS = ("auto", "pallas", "interpret", "xla")
 _NUM_WARPS = 2  # the (n + capacity)-square block: 32 × 32 at the cascade's capacity 15
-
-
-def resolve(impl: str) -> str:
-    """``"auto"`` → ``"pallas"`` on a GPU backend, ``"xla"`` otherwise; others unchanged."""
-    if impl not in IMPLS:
-        raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
-    if impl == "auto":
-        return "pallas" if jax.default_backend() == "gpu" else "xla"
-    return impl
-
-
-def _pow2(k: int) -> int:
-    return max(16, 1 << (k - 1).bit_length())
 
 
 def _step(P, q, A, l, u, lower, upper, x_ref, *, n: int, m: int, cap: int, refine: int,
@@ -166,7 +153,7 @@ def solve(qp: qpmod.QP, lower: jax.Array, upper: jax.Array, refine: int | None =
     f64 = jnp.finfo(dtype).bits >= 64
     refine = (1 if f64 else 3) if refine is None else refine
     cap = m if capacity is None else min(int(capacity), m)
-    Kd, Md = _pow2(n + cap), _pow2(m)
+    Kd, Md = kkt.block_size(n + cap), kkt.block_size(m)
     Pp = jnp.zeros((Kd, Kd), dtype).at[:n, :n].set(P)
     Ap = jnp.zeros((Md, Kd), dtype).at[:m, :n].set(A)
     vec = lambda v, k, fill=0.0: jnp.full(k, fill, dtype).at[:v.shape[0]].set(  # noqa: E731

@@ -142,9 +142,14 @@ def sweep_jax(K0, reg, rhs, pull, refine: int) -> jax.Array:
     return _sweep_solve(K0, reg, rhs, pull, refine, K0.shape[0])
 
 
+def block_size(n: int) -> int:
+    """A Triton block's side for ``n`` entries: the next power of two, at least 16."""
+    return max(16, 1 << (n - 1).bit_length())
+
+
 def _pad(K0, reg, rhs, pull):
     n = K0.shape[0]
-    N = max(16, 1 << (n - 1).bit_length())  # Triton blocks: powers of two
+    N = block_size(n)  # Triton blocks: powers of two
     if N == n:
         return n, K0, reg, rhs, pull
     K = jnp.eye(N, dtype=K0.dtype).at[:n, :n].set(K0)

@@ -302,6 +302,34 @@ def _sanitize(qp: QP, warm: QPState | None):
     return ok, QP(P, q, A, l, u), warm
 
 
+def _one_qp(qp: QP, *masks) -> tuple[QP, object, int, int]:
+    """``(qp in a common float dtype, dtype, n, m)``; raises unless ``qp`` (and every (m,)
+    array of ``masks``) is one problem: P (n, n), q (n,), A (m, n), l, u (m,)."""
+    dtype = jnp.result_type(*qp)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.result_type(float)
+    P, q, A, l, u = (jnp.asarray(v, dtype) for v in qp)
+    n, m = (q.shape[0] if q.ndim else 0), (l.shape[0] if l.ndim else 0)
+    if (q.ndim != 1 or l.shape != (m,) or u.shape != (m,) or P.shape != (n, n)
+            or A.shape != (m, n) or any(jnp.shape(k) != (m,) for k in masks)):
+        raise ValueError(f"one QP per call (vmap for batches): P (n, n), q (n,), A (m, n), "
+                         f"l, u (m,){', lower, upper (m,)' if masks else ''}; got P {P.shape}, "
+                         f"q {q.shape}, A {A.shape}, l {l.shape}, u {u.shape}")
+    return QP(P, q, A, l, u), dtype, n, m
+
+
+def _warm_arrays(warm: QPState | None, n: int, m: int, dtype) -> tuple[Array, Array, Array]:
+    """``(x0, z0, y0)`` of a warm start in ``dtype`` (zeros for ``None``); raises on shapes
+    other than (n,), (m,), (m,). Shared by the single-kernel solvers (native, qp_kernel)."""
+    if warm is None:
+        return jnp.zeros(n, dtype), jnp.zeros(m, dtype), jnp.zeros(m, dtype)
+    x0, z0, y0 = (jnp.asarray(v, dtype) for v in warm)
+    if x0.shape != (n,) or z0.shape != (m,) or y0.shape != (m,):
+        raise ValueError(f"warm start shapes {x0.shape}, {z0.shape}, {y0.shape} do not match "
+                         f"n = {n}, m = {m}")
+    return x0, z0, y0
+
+
 def _cast(qp: QP) -> QP:
     dtype = jnp.result_type(*qp)
     if not jnp.issubdtype(dtype, jnp.floating):

@@ -65,10 +65,6 @@ def resolve(impl: str) -> str:
     return impl
 
 
-def _pow2(k: int) -> int:
-    return max(16, 1 << (k - 1).bit_length())
-
-
 # --------------------------------------------------------------------------------------------
 # block arithmetic (masks and reductions only: every line lowers to Triton)
 
@@ -324,20 +320,13 @@ def _pack(prim, dual, status, polished, dtype):
 
 
 def _pad_problem(qp: qpmod.QP, warm: qpmod.QPState | None):
-    P, q, A, l, u = (jnp.shape(v) for v in qp)
-    n, m = (q[0] if len(q) == 1 else 0), (l[0] if len(l) == 1 else 0)
-    if n == 0 or m == 0 or P != (n, n) or A != (m, n) or u != (m,):
-        raise ValueError(f"one QP per call (vmap for batches) with n, m >= 1: P (n, n), q (n,), "
-                         f"A (m, n), l, u (m,); got P {P}, q {q}, A {A}, l {l}, u {u}")
+    _, _, n, m = qpmod._one_qp(qp)
+    if n == 0 or m == 0:
+        raise ValueError(f"one QP per call with n, m >= 1, got n = {n}, m = {m}")
     P, q, A, l, u = qpmod._cast(qp)
     dtype = q.dtype
-    if warm is None:
-        warm = qpmod.QPState(jnp.zeros(n, dtype), jnp.zeros(m, dtype), jnp.zeros(m, dtype))
-    x0, z0, y0 = (jnp.asarray(v, dtype) for v in warm)
-    if x0.shape != (n,) or z0.shape != (m,) or y0.shape != (m,):
-        raise ValueError(f"warm start shapes {x0.shape}, {z0.shape}, {y0.shape} do not match "
-                         f"n = {n}, m = {m}")
-    N, M = _pow2(n), _pow2(m)
+    x0, z0, y0 = qpmod._warm_arrays(warm, n, m, dtype)
+    N, M = kkt.block_size(n), kkt.block_size(m)
     Pp = jnp.eye(N, dtype=dtype).at[:n, :n].set(P)
     Ap = jnp.zeros((M, N), dtype).at[:m, :n].set(A)
     vec = lambda v, k, fill=0.0: jnp.full(k, fill, dtype).at[:v.shape[0]].set(v)  # noqa: E731

@@ -1,4 +1,4 @@
-"""Small QPs with known structure shared by the solver tests (test_qp, test_native)."""
+"""Small QPs with known structure and corpus comparisons shared by the solver tests."""
 
 import numpy as np
 
@@ -18,3 +18,49 @@ def small_problem(seed=0):
     u[3] = np.inf
     l[4] = -np.inf
     return dict(P=P, q=q, A=A, l=l, u=u)
+
+
+FIELDS = ("P", "q", "A", "l", "u")
+
+
+def padded_corpus_batch(C):
+    """Corpus QPs (dicts) padded to one shape with ``qp_corpus.pad`` (each solution
+    unchanged) and stacked: one compiled batch per solver instead of one compile per shape."""
+    import jax.numpy as jnp
+
+    from hqp_jax import qp, qp_corpus
+
+    n, m = (max(p[k].shape[0] for p in C) for k in ("q", "l"))
+    padded = [qp_corpus.pad(p, n, m) for p in C]
+    return qp.QP(*(jnp.asarray(np.stack([p[k] for p in padded])) for k in FIELDS))
+
+
+def assert_same_solve(C, a, b):
+    """``b`` (a batched QPSolution over the padded ``C``) against the reference solver's ``a``:
+    the same statuses, finite x; on the SOLVED problems x as close to DAQP's exact solution as
+    ``a``'s (+1e-6 relative) where P is definite (SOLVED bounds the residuals, not |x − x*|,
+    and these levels are ill-conditioned), P x and the objective within 1e-6 relative of ``a``'s
+    where P is singular (the minimizer is not unique); primal residuals within 1e-6.
+    Returns the number of SOLVED problems."""
+    from hqp_jax import qp, reference
+
+    np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
+    assert np.all(np.isfinite(np.asarray(b.x)))
+    n_solved = 0
+    for i, p in enumerate(C):
+        k = p["q"].shape[0]
+        xa, xb = np.asarray(a.x[i, :k]), np.asarray(b.x[i, :k])
+        if int(b.status[i]) == qp.SOLVED:
+            n_solved += 1
+            P = p["P"]
+            if np.linalg.eigvalsh(P)[0] > 1e-8:
+                xr = reference.solve_reference(*(p[f] for f in FIELDS), solver="daqp")[0]
+                rel = lambda x, xr=xr: np.max(np.abs(x - xr)) / max(1.0, np.max(np.abs(xr)))
+                assert rel(xb) <= max(1e-6, rel(xa) + 1e-6), (p["kind"], rel(xb), rel(xa))
+            else:
+                f = lambda x, P=P, q=p["q"]: 0.5 * x @ P @ x + q @ x  # noqa: E731
+                assert np.max(np.abs(P @ (xa - xb))) <= 1e-6 * max(1.0, np.max(np.abs(P @ xa)))
+                assert abs(f(xa) - f(xb)) <= 1e-6 * max(1.0, abs(f(xa))), p["kind"]
+        pa, pb = float(a.prim_res[i]), float(b.prim_res[i])
+        assert abs(pa - pb) <= 1e-6 * max(1.0, pa)
+    return n_solved

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from qp_problems import assert_same_solve, padded_corpus_batch
 from qp_problems import small_problem as _small_problem
 
 from hqp_jax import native, qp, qp_corpus, reference
@@ -31,14 +32,6 @@ def _qp(p, dtype=jnp.float64):
     return qp.QP(*(jnp.asarray(p[k], dtype) for k in FIELDS))
 
 
-def _padded_batch(C):
-    """The corpus QPs padded to one shape (qp_corpus.pad keeps each solution), stacked: one
-    compiled batch per solver instead of one compile per shape."""
-    n, m = (max(p[k].shape[0] for p in C) for k in ("q", "l"))
-    padded = [qp_corpus.pad(p, n, m) for p in C]
-    return qp.QP(*(jnp.asarray(np.stack([p[k] for p in padded])) for k in FIELDS))
-
-
 @pytest.mark.timeout(300)
 def test_matches_xla_admm_on_corpus():
     """Same statuses as hqp_jax.qp.solve on 48 corpus QPs (feasible, infeasible, unbounded;
@@ -47,31 +40,11 @@ def test_matches_xla_admm_on_corpus():
     within 1e-6 relative of it where P is singular (non-unique minimizer)."""
     C = qp_corpus.make_corpus(48, seed=1, kinds=qp_corpus.FEASIBLE_KINDS
                               + qp_corpus.INFEASIBLE_KINDS)
-    Q = _padded_batch(C)
+    Q = padded_corpus_batch(C)
     s = qp.ADMMSettings()
     a = jax.jit(jax.vmap(lambda Q: qp.solve(Q, s)))(Q)
     b = jax.jit(jax.vmap(lambda Q: native.solve(Q, s)))(Q)
-    np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
-    assert np.all(np.isfinite(np.asarray(b.x)))
-    n_solved = 0
-    for i, p in enumerate(C):
-        k = p["q"].shape[0]
-        xa, xb = np.asarray(a.x[i, :k]), np.asarray(b.x[i, :k])
-        if int(b.status[i]) == qp.SOLVED:
-            n_solved += 1
-            P = p["P"]
-            if np.linalg.eigvalsh(P)[0] > 1e-8:
-                # SOLVED bounds the residuals, not |x - x*| (ill-conditioned levels): as close
-                # to the exact solution as the XLA solver, or within 1e-6
-                xr = reference.solve_reference(*(p[f] for f in FIELDS), solver="daqp")[0]
-                rel = lambda x, xr=xr: np.max(np.abs(x - xr)) / max(1.0, np.max(np.abs(xr)))
-                assert rel(xb) <= max(1e-6, rel(xa) + 1e-6), (p["kind"], rel(xb), rel(xa))
-            else:
-                f = lambda x, P=P, q=p["q"]: 0.5 * x @ P @ x + q @ x  # noqa: E731
-                assert np.max(np.abs(P @ (xa - xb))) <= 1e-6 * max(1.0, np.max(np.abs(P @ xa)))
-                assert abs(f(xa) - f(xb)) <= 1e-6 * max(1.0, abs(f(xa))), p["kind"]
-        pa, pb = float(a.prim_res[i]), float(b.prim_res[i])
-        assert abs(pa - pb) <= 1e-6 * max(1.0, pa)
+    n_solved = assert_same_solve(C, a, b)
     assert n_solved >= 12, n_solved  # the comparison above is not vacuous
 
 
@@ -199,7 +172,7 @@ def test_active_set_solve_matches_xla():
     the same objective (1e-9 relative), the same P x (1e-7: x itself may move along P's null
     space, where only the 1e-10 regularization pins it) and feasible."""
     C = qp_corpus.make_corpus(36, seed=4)
-    Q = _padded_batch(C)
+    Q = padded_corpus_batch(C)
     s = qp.ADMMSettings(iters=200)
     sol = jax.jit(jax.vmap(lambda Q: qp.solve(Q, s)))(Q)
     xla = jax.jit(jax.vmap(lambda Q, lo, up, xr: qp.active_set_solve(Q, lo, up, x_ref=xr)))

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from qp_problems import small_problem
+from qp_problems import assert_same_solve, padded_corpus_batch, small_problem
 
 from hqp_jax import qp, qp_corpus, qp_kernel, reference
 
@@ -34,36 +34,12 @@ def test_matches_xla_admm_on_corpus():
     where it is singular (non-unique minimizer)."""
     C = qp_corpus.make_corpus(48, seed=1, kinds=qp_corpus.FEASIBLE_KINDS
                               + qp_corpus.INFEASIBLE_KINDS)
-    n, m = (max(p[k].shape[0] for p in C) for k in ("q", "l"))
-    padded = [qp_corpus.pad(p, n, m) for p in C]
-    Q = qp.QP(*(jnp.asarray(np.stack([p[k] for p in padded])) for k in FIELDS))
+    Q = padded_corpus_batch(C)
     s = qp.ADMMSettings()
-    ours = jax.jit(jax.vmap(lambda Q: qp_kernel.solve(Q, s, impl="xla")))
-    xla = jax.jit(jax.vmap(lambda Q: qp.solve(Q, s)))
-    a, b = xla(Q), ours(Q)
-    np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
-    assert np.all(np.isfinite(np.asarray(b.x)))
+    a = jax.jit(jax.vmap(lambda Q: qp.solve(Q, s)))(Q)
+    b = jax.jit(jax.vmap(lambda Q: qp_kernel.solve(Q, s, impl="xla")))(Q)
+    n_solved = assert_same_solve(C, a, b)
     statuses = set(np.asarray(b.status).tolist())
-    n_solved = 0
-    for i, p in enumerate(C):
-        k = p["q"].shape[0]
-        xa, xb = np.asarray(a.x[i, :k]), np.asarray(b.x[i, :k])
-        if int(b.status[i]) == qp.SOLVED:
-            n_solved += 1
-            P = p["P"]
-            if np.linalg.eigvalsh(P)[0] > 1e-8:
-                # unique minimizer: SOLVED bounds the residuals, not |x − x*| (these levels are
-                # ill-conditioned: one lands 3.7e-6 from DAQP's x with XLA, 2.8e-6 with the
-                # kernel), so x must be as close to DAQP's as XLA's, or within 1e-6 of it
-                xr = reference.solve_reference(*(p[f] for f in FIELDS), solver="daqp")[0]
-                rel = lambda x, xr=xr: np.max(np.abs(x - xr)) / max(1.0, np.max(np.abs(xr)))
-                assert rel(xb) <= max(1e-6, rel(xa) + 1e-6), (p["kind"], rel(xb), rel(xa))
-            else:  # P singular (pinned level forms): what every minimizer shares, P x and f
-                f = lambda x, P=P, q=p["q"]: 0.5 * x @ P @ x + q @ x  # noqa: E731
-                assert np.max(np.abs(P @ (xa - xb))) <= 1e-6 * max(1.0, np.max(np.abs(P @ xa)))
-                assert abs(f(xa) - f(xb)) <= 1e-6 * max(1.0, abs(f(xa))), p["kind"]
-        pa, pb = float(a.prim_res[i]), float(b.prim_res[i])
-        assert abs(pa - pb) <= 1e-6 * max(1.0, pa)
     assert n_solved >= 12, n_solved  # the comparison above is not vacuous
     assert {qp.SOLVED, qp.MAX_ITER, qp.DUAL_INFEASIBLE} <= statuses, statuses
     # x1 >= 1 and x1 <= -1: primal infeasible, flagged as such by both

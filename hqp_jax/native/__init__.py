@@ -145,32 +145,11 @@ def _attrs(settings: qpmod.ADMMSettings) -> dict:
     )
 
 
-def _one_qp(qp: qpmod.QP, *masks) -> tuple[qpmod.QP, object, int, int]:
-    """``(qp in a common float dtype, dtype, n, m)``; raises unless ``qp`` (and every (m,)
-    array of ``masks``) is one problem: P (n, n), q (n,), A (m, n), l, u (m,)."""
-    dtype = jnp.result_type(*qp)
-    if not jnp.issubdtype(dtype, jnp.floating):
-        dtype = jnp.result_type(float)
-    P, q, A, l, u = (jnp.asarray(v, dtype) for v in qp)
-    n, m = (q.shape[0] if q.ndim else 0), (l.shape[0] if l.ndim else 0)
-    if (q.ndim != 1 or l.shape != (m,) or u.shape != (m,) or P.shape != (n, n)
-            or A.shape != (m, n) or any(jnp.shape(k) != (m,) for k in masks)):
-        raise ValueError(f"one QP per call (vmap for batches): P (n, n), q (n,), A (m, n), "
-                         f"l, u (m,){', lower, upper (m,)' if masks else ''}; got P {P.shape}, "
-                         f"q {q.shape}, A {A.shape}, l {l.shape}, u {u.shape}")
-    return qpmod.QP(P, q, A, l, u), dtype, n, m
-
-
 def _solve_fwd_only(settings: qpmod.ADMMSettings, qp: qpmod.QP,
                     warm: qpmod.QPState | None) -> qpmod.QPSolution:
     build()
-    (P, q, A, l, u), dtype, n, m = _one_qp(qp)
-    if warm is None:
-        warm = qpmod.QPState(jnp.zeros(n, dtype), jnp.zeros(m, dtype), jnp.zeros(m, dtype))
-    x0, z0, y0 = (jnp.asarray(v, dtype) for v in warm)
-    if x0.shape != (n,) or z0.shape != (m,) or y0.shape != (m,):
-        raise ValueError(f"warm start shapes {x0.shape}, {z0.shape}, {y0.shape} do not match "
-                         f"n = {n}, m = {m}")
+    (P, q, A, l, u), dtype, n, m = qpmod._one_qp(qp)
+    x0, z0, y0 = qpmod._warm_arrays(warm, n, m, dtype)
     vec = lambda k: jax.ShapeDtypeStruct((k,), dtype)
     scal = jax.ShapeDtypeStruct((), dtype)
     i32 = jax.ShapeDtypeStruct((), jnp.int32)
@@ -226,7 +205,7 @@ def active_set_solve(
     (the cascade's fast path wraps it in its own implicit VJP); ``vmap`` loops in the kernel.
     """
     build()
-    (P, q, A, l, u), dtype, n, m = _one_qp(qp, lower, upper)
+    (P, q, A, l, u), dtype, n, m = qpmod._one_qp(qp, lower, upper)
     f64 = jnp.finfo(dtype).bits >= 64
     if refine is None:
         refine = 1 if f64 else 3
