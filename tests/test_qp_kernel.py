@@ -80,18 +80,11 @@ def test_interpret_kernel_equals_its_body():
 
 
 @pytest.mark.timeout(200)
-def test_vmap_warm_start_and_float32():
-    """vmap equals the single solves (1e-12); a warm start from the solution stays there
-    (1e-9); float32 has the XLA solver's float32 status and x within 1e-3 of float64."""
-    C = qp_corpus.make_corpus(4, seed=2, kinds=("rhqp_level1",))
-    Q = qp.QP(*(jnp.asarray(np.stack([p[k] for p in C])) for k in FIELDS))
+def test_warm_start_and_float32():
+    """A warm start from the solution stays there (1e-9); float32 has the XLA solver's
+    float32 status and x within 1e-3 of float64. (Batches under vmap: the corpus test.)"""
     s = qp.ADMMSettings()
     single = jax.jit(lambda Q, w=None: qp_kernel.solve(Q, s, w))
-    batched = jax.jit(jax.vmap(lambda Q: qp_kernel.solve(Q, s)))(Q)
-    for i, p in enumerate(C):
-        one = single(_qp(p))
-        np.testing.assert_allclose(np.asarray(batched.x[i]), np.asarray(one.x), atol=1e-12)
-        assert int(batched.status[i]) == int(one.status)
     p = small_problem()
     sol = single(_qp(p))
     assert int(sol.status) == qp.SOLVED
