@@ -147,6 +147,7 @@ def solve(qp: qpmod.QP, lower: jax.Array, upper: jax.Array, refine: int | None =
         convention, and whether it is a KKT point of the full problem.
     """
     impl = resolve(impl)
+    qpmod._one_qp(qp, lower, upper)  # one problem per call (vmap for batches), else raise
     P, q, A, l, u = qpmod._cast(qp)
     dtype = q.dtype
     n, m = q.shape[0], l.shape[0]

@@ -100,6 +100,8 @@ def test_lowers_to_one_triton_kernel_for_cuda():
     assert text.count("__gpu$xla.gpu.triton") == 1
     with pytest.raises(ValueError, match="impl must be one of"):
         active_set_kernel.solve(Q, mask, mask, impl="cuda")
+    with pytest.raises(ValueError, match="one QP per call"):
+        active_set_kernel.solve(Q, mask, mask)  # a batch without vmap
 
 
 @pytest.mark.timeout(400)
