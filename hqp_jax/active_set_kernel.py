@@ -39,7 +39,7 @@ from jax import lax
 
 from hqp_jax import kkt
 from hqp_jax import qp as qpmod
-from hqp_jax.qp_kernel import IMPLS, resolve
+from hqp_jax.qp_kernel import IMPLS, _all, _fin, _mtv, _mv, _norm, resolve
 
 __all__ = ["IMPLS", "resolve", "solve"]
 
@@ -94,12 +94,9 @@ def _step(P, q, A, l, u, lower, upper, x_ref, *, n: int, m: int, cap: int, refin
     rhs = jnp.where(var, -q, 0.0)
     K0, rhs, act = lax.fori_loop(0, cap, put, (K0, rhs, jnp.zeros(K, dtype)))
     d = jnp.where(var, reg, jnp.where(iK < n + cap, -reg * act, 0.0))
-    Kinv = kkt._sweep_inverse(jnp.where(eye, K0 + d[None, :], K0), n + cap, loop=True)
     pull = jnp.where(var, reg * x_ref, 0.0)
-    w = jnp.sum(Kinv * (rhs + pull)[None, :], axis=1)
-    for _ in range(refine):
-        w = w + jnp.sum(Kinv * (rhs - jnp.sum(K0 * w[None, :], axis=1))[None, :], axis=1)
-    w = jnp.where(iK < n + cap, w, 0.0)
+    # the padding (K0 = I there, d = rhs = 0) keeps w = 0
+    w = kkt._sweep_solve(K0, d, rhs, pull, refine, n + cap, loop=True)
     x = jnp.where(var, w, 0.0)
 
     # scatter the slots' multipliers back to their rows
@@ -110,21 +107,18 @@ def _step(P, q, A, l, u, lower, upper, x_ref, *, n: int, m: int, cap: int, refin
     y = lax.fori_loop(0, cap, take, jnp.zeros(M, dtype))
 
     # the certificate (qp.active_set_solve)
-    Ax = jnp.sum(A * x[None, :], axis=1)
+    Ax = _mv(A, x)
     rs = 1.0 + jnp.maximum(jnp.max(jnp.abs(jnp.where(l_fin, l, 0.0))),
                            jnp.max(jnp.abs(jnp.where(u_fin, u, 0.0))))
     feas = (Ax >= jnp.where(l_fin, l, -jnp.inf) - tol * rs) & (
         Ax <= jnp.where(u_fin, u, jnp.inf) + tol * rs)
-    grad = jnp.sum(P * x[None, :], axis=1) + q
-    dual = jnp.max(jnp.abs(grad + jnp.sum(A * y[:, None], axis=0)))
+    grad = _mv(P, x) + q
+    dual = _norm(grad + _mtv(A, y))
     dscale = 1.0 + jnp.maximum(jnp.max(jnp.abs(grad)), jnp.max(jnp.abs(q)))
     signs = jnp.where(lo & ~eq, y <= tol * dscale, True) & jnp.where(up & ~eq,
                                                                      y >= -tol * dscale, True)
-    fin_x = jnp.abs(x) < jnp.inf
-    fin_y = jnp.abs(y) < jnp.inf
-    allf = lambda v: jnp.min(jnp.where(v, 1.0, 0.0)) > 0.5  # noqa: E731
-    finite = allf(fin_x) & allf(fin_y)
-    ok = finite & allf(feas | (iM >= m)) & allf(signs) & (dual <= tol * dscale) & fits
+    finite = _all(_fin(x)) & _all(_fin(y))
+    ok = finite & _all(feas | (iM >= m)) & _all(signs) & (dual <= tol * dscale) & fits
     return (jnp.where(finite, x, 0.0), jnp.where(finite, y, 0.0),
             jnp.where(ok, 1.0, 0.0).astype(dtype))
 

@@ -125,11 +125,11 @@ def _sweep_inverse(a: jax.Array, n: int, loop: bool = False) -> jax.Array:
     return a
 
 
-def _sweep_solve(K0, reg, rhs, pull, refine, n):
+def _sweep_solve(K0, reg, rhs, pull, refine, n, loop: bool = False):
     N = K0.shape[0]
     eye = jax.lax.broadcasted_iota(jnp.int32, (N, N), 0) == jax.lax.broadcasted_iota(
         jnp.int32, (N, N), 1)
-    Kinv = _sweep_inverse(K0 + jnp.where(eye, reg[None, :], 0.0), n)
+    Kinv = _sweep_inverse(K0 + jnp.where(eye, reg[None, :], 0.0), n, loop)
     w = jnp.sum(Kinv * (rhs + pull)[None, :], axis=1)
     for _ in range(refine):
         res = rhs - jnp.sum(K0 * w[None, :], axis=1)
