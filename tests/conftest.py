@@ -13,12 +13,20 @@ Also, for the suite's wall time on a 2-core CPU (CI):
 * the background jobs of ``tests/background.py``: the subprocess work of the tests marked
   ``@pytest.mark.background(name)`` starts when collection ends and runs beside the
   in-process tests; those tests run last and check the jobs' results.
+* the tests marked ``@pytest.mark.offload``: heavy in-process tests (a minute or more of
+  compiling each) that run in one child pytest, itself the first background job, so that they
+  use the second core too. In their place the session runs, last, a stand-in per test that
+  reports the child's outcome of that test (its failure text, or its skip reason). The child
+  runs them as ordinary tests (``HQP_JAX_OFFLOADED=1``), as does a session run with that
+  variable set (``HQP_JAX_OFFLOADED=1 pytest tests/test_x.py::test_y`` to debug one).
 """
 
 import os
 import pathlib
 import shutil
+import sys
 import tempfile
+import xml.etree.ElementTree as ET
 
 import pytest
 
@@ -48,18 +56,92 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "standard")
 
 _BG_DIR = tempfile.mkdtemp(prefix="hqp_jax_test_background_")
+_CHILD = os.environ.get("HQP_JAX_OFFLOADED") == "1"  # run offload-marked tests in-process
+_ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 
 def pytest_configure(config):
     config.addinivalue_line(
         "markers", "background(name): the test checks the background job `name` "
         "(tests/background.py); it runs at the end of the session")
+    config.addinivalue_line(
+        "markers", "offload: run in the child pytest of the background job 'offload' "
+        "(see tests/conftest.py); a stand-in reports its outcome at the end of the session")
+
+
+class Offloaded(pytest.Item):
+    """Stand-in for an offload-marked test: its outcome in the child pytest."""
+
+    def __init__(self, *, timeout: float, **kw):
+        super().__init__(**kw)
+        self.add_marker(pytest.mark.timeout(timeout))
+        self.add_marker(pytest.mark.background("offload"))
+
+    def runtest(self):
+        outcomes = background.result("offload")
+        if self.nodeid not in outcomes:
+            raise AssertionError(f"the child pytest did not report {self.nodeid} "
+                                 f"(log: {_BG_DIR}/offload/log.txt)\n{outcomes['']}")
+        kind, text = outcomes[self.nodeid]
+        if kind == "skipped":
+            pytest.skip(text)
+        if kind != "passed":
+            raise AssertionError(f"{kind} in the child pytest:\n{text}")
+
+    def repr_failure(self, excinfo):
+        return str(excinfo.value)
+
+    def reportinfo(self):
+        return self.path, None, f"{self.name} (offloaded)"
+
+
+def _timeout(item) -> float:
+    m = item.get_closest_marker("timeout")
+    return float(m.args[0]) if m is not None and m.args else 600.0
+
+
+def _offload_job(nodeids, timeout):
+    def run(folder):
+        xml = folder / "junit.xml"
+        log = folder / "log.txt"
+        cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-o",
+               "addopts=", f"--junitxml={xml}", *nodeids]
+        with open(log, "w") as f:
+            res = background.run(cmd, timeout=timeout, cwd=_ROOT, stdout=f, stderr=f,
+                                 env={**os.environ, "HQP_JAX_OFFLOADED": "1"})
+        outcomes = {"": f"child pytest rc {res.returncode}; log tail:\n"
+                        f"{log.read_text()[-3000:]}"}
+        if xml.exists():
+            for case in ET.parse(xml).getroot().iter("testcase"):
+                path = case.get("classname", "").replace(".", "/")
+                nodeid = f"{path}.py::{case.get('name')}"
+                kind, text = "passed", ""
+                for tag in ("failure", "error", "skipped"):
+                    el = case.find(tag)
+                    if el is not None:
+                        kind = "failed" if tag == "failure" else tag
+                        text = (el.get("message") or "") + "\n" + (el.text or "")
+                        break
+                if kind == "passed" or nodeid not in outcomes:  # call over teardown error
+                    outcomes[nodeid] = (kind, text)
+        return outcomes
+
+    return run
 
 
 @pytest.hookimpl(trylast=True)
 def pytest_collection_modifyitems(session, config, items):
-    # After deselection and pytest's own fixture-scope ordering: the tests that wait for a
-    # background job go last (stable order), so the jobs overlap the in-process tests.
+    # After deselection and pytest's own fixture-scope ordering: the offload-marked tests are
+    # replaced by stand-ins, and the tests that wait for a background job go last (stable
+    # order), so the jobs overlap the in-process tests.
+    if not _CHILD:
+        off = [it for it in items if it.get_closest_marker("offload")]
+        if off:
+            budget = sum(_timeout(it) for it in off)
+            background.JOBS["offload"] = _offload_job([it.nodeid for it in off], budget)
+            stand = {id(it): Offloaded.from_parent(it.parent, name=it.name, timeout=budget)
+                     for it in off}
+            items[:] = [stand.get(id(it), it) for it in items]
     waiting = [it for it in items if it.get_closest_marker("background")]
     if waiting:
         rest = [it for it in items if not it.get_closest_marker("background")]
@@ -72,6 +154,8 @@ def pytest_collection_finish(session):
         m = it.get_closest_marker("background")
         if m is not None and m.args[0] not in names:
             names.append(m.args[0])
+    if "offload" in names:  # the longest job, and its stand-ins wait on it first
+        names.insert(0, names.pop(names.index("offload")))
     if names and not session.config.option.collectonly:
         background.start(names, pathlib.Path(_BG_DIR))
 

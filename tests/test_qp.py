@@ -104,6 +104,7 @@ def test_corpus_against_exact(corpus, dtype):
         assert np.all(err[solved] <= 1e-4), np.max(err[solved])
 
 
+@pytest.mark.offload  # ~1 min of compiling: runs in the child pytest (conftest.py)
 @pytest.mark.timeout(300)
 def test_ipm_polished_corpus_against_exact(corpus):
     """The interior point (50 iterations) with its active-set polish on the 500-QP corpus,

@@ -153,6 +153,7 @@ def _rollout_setup():
     return ctrl, one, x0, vg, f
 
 
+@pytest.mark.offload  # ~1 min of compiling: runs in the child pytest (conftest.py)
 @pytest.mark.timeout(600)
 def test_rollout_gradient_matches_fd_and_is_finite_with_saturated_torque():
     """100-step rollout (MJX physics + rHQP at 1 kHz, remat): d loss / d (log kp, kv, kvj,
@@ -184,6 +185,7 @@ def test_rollout_gradient_matches_fd_and_is_finite_with_saturated_torque():
     assert float(jnp.linalg.norm(g_t["log_g"])) > 0
 
 
+@pytest.mark.offload  # ~1 min of compiling: runs in the child pytest (conftest.py)
 @pytest.mark.timeout(300)
 def test_differentiable_model_keeps_the_trajectory():
     """tuning.differentiable (one constraint-solver iteration, needed for reverse mode) leaves
