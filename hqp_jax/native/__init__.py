@@ -12,9 +12,10 @@ and :func:`gram_schmidt` (``nullspace.cc``, the null spaces between levels).
 * Same answers: the arithmetic is the same sequence of operations except that an iteration
   applies ``K⁻¹`` and ``A~`` as three mat-vecs where :func:`hqp_jax.qp.setup` folds them into one
   ``(n + m)``-square iteration matrix (on the CPU the folded form cost the same per iteration
-  and 6 µs more to set up), and that dot products are summed in a fixed four-lane order; the
-  two agree to round-off amplified by the iteration (``tests/test_native.py`` compares them on
-  the cascade's own level QPs and on the corpus).
+  and 6 µs more to set up), and that sums run in a fixed order of their own (the mat-vecs of
+  the iteration, the polish and the residuals as sums of matrix columns held in vector
+  registers, the rest in four lanes); the two agree to round-off amplified by the iteration
+  (``tests/test_native.py`` compares them on the cascade's own level QPs and on the corpus).
 * ``jit``, ``vmap`` (``vmap_method="broadcast_all"``: a batch is one call that loops over its
   problems) and ``grad``. Gradients are always the implicit mode of :mod:`hqp_jax.qp` (the
   ``custom_vjp`` through the KKT system of the identified active set), whatever

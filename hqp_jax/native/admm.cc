@@ -140,6 +140,69 @@ void matvec(const T* __restrict M, const T* __restrict v, T* __restrict out, int
   for (; i < rows; ++i) out[i] = dot4(M + i * cols, v, cols);
 }
 
+// out[0:4B] = sum_j v[j] Mt[j, 0:4B] (j < k) for the (k, stride) row-major Mt whose rows are
+// zero-padded to stride = 4B: the product M v of M = Mt' as a sum of its columns, the 4B outputs
+// held in B vector registers (no horizontal sums). With B <= 4 the even and odd j go to two
+// accumulator sets (twice the independent chains), added at the end: one fixed order.
+template <typename T, int B>
+void colsum_b(const T* __restrict Mt, int stride, const T* __restrict v, int k,
+              T* __restrict out) {
+  using L = hqp_native::Lanes<T>;
+  typedef typename L::V V;
+  constexpr int S = B <= 4 ? 2 : 1;
+  V acc[S][B] = {};
+  int j = 0;
+  for (; j + S <= k; j += S)
+    for (int s = 0; s < S; ++s) {
+      const T c = v[j + s];
+      const T* r = Mt + (j + s) * stride;
+      for (int b = 0; b < B; ++b) acc[s][b] += L::load(r + 4 * b) * c;
+    }
+  for (; j < k; ++j) {
+    const T c = v[j];
+    const T* r = Mt + j * stride;
+    for (int b = 0; b < B; ++b) acc[0][b] += L::load(r + 4 * b) * c;
+  }
+  for (int b = 0; b < B; ++b) {
+    V t = acc[0][b];
+    if (S == 2) t += acc[S - 1][b];
+    L::store(out + 4 * b, t);
+  }
+}
+
+// colsum_b for any stride (a multiple of 4): register-held outputs up to 64, else in memory.
+template <typename T>
+void colsum(const T* __restrict Mt, int stride, const T* __restrict v, int k,
+            T* __restrict out) {
+  switch (stride / 4) {
+#define HQP_COLSUM(B) \
+  case B:             \
+    return colsum_b<T, B>(Mt, stride, v, k, out);
+    HQP_COLSUM(1) HQP_COLSUM(2) HQP_COLSUM(3) HQP_COLSUM(4) HQP_COLSUM(5) HQP_COLSUM(6)
+    HQP_COLSUM(7) HQP_COLSUM(8) HQP_COLSUM(9) HQP_COLSUM(10) HQP_COLSUM(11) HQP_COLSUM(12)
+    HQP_COLSUM(13) HQP_COLSUM(14) HQP_COLSUM(15) HQP_COLSUM(16)
+#undef HQP_COLSUM
+    default:
+      break;
+  }
+  std::fill(out, out + stride, T(0));
+  for (int j = 0; j < k; ++j) {
+    const T c = v[j];
+    const T* r = Mt + j * stride;
+#pragma omp simd
+    for (int i = 0; i < stride; ++i) out[i] += r[i] * c;
+  }
+}
+
+// (rows, stride) row-major copy of the (rows, cols) row-major M, each row zero-padded.
+template <typename T>
+void pad_rows(const T* M, int rows, int cols, int stride, T* out) {
+  for (int i = 0; i < rows; ++i) {
+    std::copy(M + i * cols, M + (i + 1) * cols, out + i * stride);
+    std::fill(out + i * stride + cols, out + (i + 1) * stride, T(0));
+  }
+}
+
 // out (cols, rows) = M' for the (rows, cols) row-major M: products with M' become dot
 // products over contiguous rows (an axpy form re-reads and re-writes its output per row).
 template <typename T>
@@ -212,14 +275,16 @@ struct Residuals {
   T prim, dual, ptol, dtol;
 };
 
-// OSQP's unscaled residuals at (x, z, y) of the problem (P, q, A), At = A'; scratch Ax (m),
-// Px, Aty (n).
+// OSQP's unscaled residuals at (x, z, y) of the problem (P, q, A), given as colsum operands:
+// Pp = P (n, n4) and Ap = A (m, n4), Atp = A' (n, m4), rows zero-padded to n4 / m4; scratch
+// Ax (m4), Px, Aty (n4).
 template <typename T>
-Residuals<T> residuals(const T* P, const T* q, const T* A, const T* At, const T* x, const T* z,
-                       const T* y, int n, int m, T* Ax, T* Px, T* Aty) {
-  matvec(A, x, Ax, m, n);
-  matvec(P, x, Px, n, n);
-  matvec(At, y, Aty, n, m);
+Residuals<T> residuals(const T* Pp, const T* q, const T* Ap, const T* Atp, const T* x,
+                       const T* z, const T* y, int n, int m, T* Ax, T* Px, T* Aty) {
+  const int n4 = (n + 3) & ~3, m4 = (m + 3) & ~3;
+  colsum(Atp, m4, x, n, Ax);
+  colsum(Pp, n4, x, n, Px);  // P symmetric (sanitized)
+  colsum(Ap, n4, y, m, Aty);
   Residuals<T> r{0, 0, 0, 0};
   for (int i = 0; i < m; ++i) {
     r.prim = std::max(r.prim, std::abs(Ax[i] - z[i]));
@@ -242,11 +307,12 @@ class Solver {
     Ps_.resize(nn), qs_.resize(n), As_.resize(mn), ls_.resize(m), us_.resize(m);
     D_.resize(n), E_.resize(m), rho_.resize(m), eq_.resize(m), K_.resize(nn);
     x_.resize(n), z_.resize(m), y_.resize(m), xp_.resize(n), yp_.resize(m);
-    v_.resize(std::max(n, m)), w_.resize(std::max(n, m));
-    ax_.resize(m), px_.resize(n), aty_.resize(n);
+    const int n4 = (n + 3) & ~3, m4 = (m + 3) & ~3;  // colsum writes whole rows of 4
+    v_.resize(std::max(n4, m4)), w_.resize(std::max(n, m));
+    ax_.resize(m4), px_.resize(n4), aty_.resize(n4);
     bx_.resize(n), bz_.resize(m), by_.resize(m);
-    lower_.resize(m), upper_.resize(m), act_.resize(m), b_.resize(m), rhs0_.resize(n);
-    sx_.resize(n), sy_.resize(m), sz_.resize(m), ox_.resize(n), oz_.resize(m),
+    lower_.resize(m), upper_.resize(m), act_.resize(m), b_.resize(m), rhs0_.resize(n4);
+    sx_.resize(n), sy_.resize(m), sz_.resize(m4), ox_.resize(n), oz_.resize(m4),
         oy_.resize(m);
   }
 
@@ -271,6 +337,9 @@ class Solver {
     for (int i = 0; i < n; ++i) q_[i] = ok ? q[i] : T(0);
     for (int i = 0; i < m * n; ++i) A_[i] = ok ? A[i] : T(0);
     transpose(A_.data(), m, n, At_.data());
+    pad_rows(P_.data(), n, n, n4_, PP_.data());
+    pad_rows(A_.data(), m, n, n4_, AP_.data());
+    pad_rows(At_.data(), n, m, m4_, AtP_.data());
     for (int i = 0; i < m; ++i) {
       l_[i] = ok ? l[i] : -inf;
       u_[i] = ok ? u[i] : inf;
@@ -328,7 +397,7 @@ class Solver {
         }
         pol |= acc;
         for (int j = 0; j < n; ++j) sx_[j] = fin(ox_[j]);
-        matvec(As_.data(), sx_.data(), sz_.data(), m, n);
+        colsum(AstP_.data(), m4_, sx_.data(), n, sz_.data());
         for (int i = 0; i < m; ++i) sy_[i] = fin(oy_[i]);
       }
     }
@@ -350,8 +419,8 @@ class Solver {
 
  private:
   Residuals<T> res(const T* x, const T* z, const T* y) {
-    return residuals(P_.data(), q_.data(), A_.data(), At_.data(), x, z, y, n_, m_, ax_.data(),
-                     px_.data(), aty_.data());
+    return residuals(PP_.data(), q_.data(), AP_.data(), AtP_.data(), x, z, y, n_, m_,
+                     ax_.data(), px_.data(), aty_.data());
   }
 
   void ruiz() {  // D_, E_, c_ (qp._ruiz)
@@ -423,22 +492,27 @@ class Solver {
     cholesky(K_.data(), n);
     // Explicit K^-1, as qp.setup: one mat-vec per iteration instead of two triangular solves.
     cho_inverse(K_.data(), Kinv_.data(), n);
+    // The iteration's three products as column sums (colsum): rows padded to n4 / m4. A~' v
+    // sums the rows of A~, K^-1 r those of K^-1 (symmetric), A~ x^ those of A~'.
+    pad_rows(As_.data(), m, n, n4_, AsP_.data());
+    pad_rows(Kinv_.data(), n, n, n4_, KinvP_.data());
+    pad_rows(Ast_.data(), n, m, m4_, AstP_.data());
   }
 
   void step() {  // one over-relaxed ADMM iteration on the scaled state (qp._step)
     const int n = n_, m = m_;
     const T a = T(s_.alpha), b = T(1) - a, sigma = T(s_.sigma);
     T* v = w_.data();    // (m) rho z - y
-    T* t = v_.data();    // (n) A~' v, then x^
-    T* rhs = cx_.data();  // (n)
-    T* zt = cz_.data();   // (m) z^ = A~ x^
+    T* t = t4_.data();   // (n4) A~' v, then x^
+    T* rhs = r4_.data();  // (n4)
+    T* zt = z4_.data();   // (m4) z^ = A~ x^
 #pragma omp simd
     for (int i = 0; i < m; ++i) v[i] = rho_[i] * z_[i] - y_[i];
-    matvec(Ast_.data(), v, t, n, m);
+    colsum(AsP_.data(), n4_, v, m, t);
 #pragma omp simd
     for (int j = 0; j < n; ++j) rhs[j] = t[j] + sigma * x_[j] - qs_[j];
-    matvec(Kinv_.data(), rhs, t, n, n);
-    matvec(As_.data(), t, zt, m, n);
+    colsum(KinvP_.data(), n4_, rhs, n, t);
+    colsum(AstP_.data(), m4_, t, n, zt);
 #pragma omp simd
     for (int i = 0; i < m; ++i) {
       const T zr = a * zt[i] + b * z_[i];
@@ -478,7 +552,7 @@ class Solver {
       for (int i = 0; i < n; ++i) Kp_[i * n + i] += delta;
       add_gram(As_.data(), wt_.data(), Kp_.data(), m, n);  // P~ + delta I + prho Aw' Aw
       cholesky(Kp_.data(), n, kpinvd_.data());
-      matvec(Ast_.data(), b_.data(), rhs0_.data(), n, m);  // Aw' b (b = 0 off the active set)
+      colsum(AsP_.data(), n4_, b_.data(), m, rhs0_.data());  // Aw' b (b = 0 off the active set)
       for (int j = 0; j < n; ++j) rhs0_[j] = prho * rhs0_[j] - qs_[j];
       kp_valid_ = true;
     }
@@ -486,14 +560,14 @@ class Solver {
     for (int i = 0; i < m; ++i) oy_[i] = act_[i] * sy_[i];
     T* t = v_.data();
     for (int64_t k = 0; k < s_.polish_iters; ++k) {
-      matvec(Ast_.data(), oy_.data(), t, n, m);  // Aw' y (y = 0 off the active set)
+      colsum(AsP_.data(), n4_, oy_.data(), m, t);  // Aw' y (y = 0 off the active set)
       for (int j = 0; j < n; ++j) t[j] = delta * ox_[j] + rhs0_[j] - t[j];
       cho_solve(Kp_.data(), kpinvd_.data(), t, n);
       std::copy(t, t + n, ox_.begin());
-      matvec(As_.data(), ox_.data(), oz_.data(), m, n);
+      colsum(AstP_.data(), m4_, ox_.data(), n, oz_.data());
       for (int i = 0; i < m; ++i) oy_[i] = act_[i] * (oy_[i] + prho * (oz_[i] - b_[i]));
     }
-    matvec(As_.data(), ox_.data(), oz_.data(), m, n);
+    colsum(AstP_.data(), m4_, ox_.data(), n, oz_.data());
     for (int i = 0; i < m; ++i) oz_[i] = clip(oz_[i], ls_[i], us_[i]);
   }
 
@@ -545,6 +619,14 @@ class Solver {
   std::vector<T> kpinvd_ = std::vector<T>(n_);  // 1 / diag of the polish factor
   std::vector<T> At_ = std::vector<T>(size_t(m_) * n_), Ast_ = std::vector<T>(size_t(m_) * n_);
   std::vector<T> cx_ = std::vector<T>(n_), cz_ = std::vector<T>(m_), cy_ = std::vector<T>(m_);
+  // The iteration's padded operands (setup) and work vectors (step): rows of n4_ / m4_.
+  int n4_ = (n_ + 3) & ~3, m4_ = (m_ + 3) & ~3;
+  std::vector<T> AsP_ = std::vector<T>(size_t(m_) * n4_), KinvP_ = std::vector<T>(size_t(n_) * n4_);
+  std::vector<T> AstP_ = std::vector<T>(size_t(n_) * m4_);
+  std::vector<T> t4_ = std::vector<T>(n4_), r4_ = std::vector<T>(n4_), z4_ = std::vector<T>(m4_);
+  // The unscaled problem as colsum operands (the residuals).
+  std::vector<T> PP_ = std::vector<T>(size_t(n_) * n4_), AP_ = std::vector<T>(size_t(m_) * n4_);
+  std::vector<T> AtP_ = std::vector<T>(size_t(n_) * m4_);
 };
 
 template <ffi::DataType DT>
