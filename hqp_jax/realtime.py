@@ -260,6 +260,105 @@ class RealtimeController:
         return self.solve(self.pack(data, t))
 
 
+class RealtimeQP:
+    """One QP shape ahead-of-time compiled for a real-time loop, one array in and one out.
+
+    A jitted call's Python dispatch grows with its arrays: on the dev CPU ~7 µs for five
+    inputs and one output, ~15 µs for the seven outputs of a :class:`~hqp_jax.qp.QPSolution`,
+    paid on every standalone solve. Here the problem is copied into one preallocated input
+    vector ``[P (n n), q (n), A (m n), l (m), u (m)]`` and the compiled solve returns one
+    vector ``[x (n), z (m), y (m), prim_res, dual_res, status, polished]``, which also warm
+    starts the next call (``warm_start=True``) without leaving the device::
+
+        rt = RealtimeQP(n, m)                  # compiles once (float64)
+        for each tick:
+            sol = rt.solve(P, q, A, l, u)      # numpy views, valid until the next solve
+            use(sol.x)
+
+    Args:
+        n, m: variables and constraint rows (Python ints >= 1).
+        settings: static :class:`~hqp_jax.qp.ADMMSettings`.
+        solver: ``"native"`` (:func:`hqp_jax.native.solve`), ``"xla"``
+            (:func:`hqp_jax.qp.solve`) or ``"auto"``: native where its kernel builds.
+        dtype: float64 (needs ``jax_enable_x64``) or float32.
+        warm_start: start each solve from the previous answer (zeros after :meth:`reset`);
+            ``False``: every solve starts cold, as ``qp.solve(problem, settings)``.
+
+    Returns of :meth:`solve`: a :class:`~hqp_jax.qp.QPSolution` whose ``x, z, y`` are numpy
+    views of the output, ``prim_res``, ``dual_res`` floats, ``status`` an int, ``polished`` a
+    bool. Bounds are as in :mod:`hqp_jax.qp` (``±inf`` or magnitude ``>= 1e20``: none);
+    non-finite data gives ``status == NON_FINITE`` and a finite output, never NaN.
+    """
+
+    def __init__(self, n: int, m: int, settings=None, solver: str = "auto",
+                 dtype=np.float64, warm_start: bool = True):
+        from hqp_jax import native
+        from hqp_jax import qp as qpmod
+
+        for name, v in (("n", n), ("m", m)):
+            if not isinstance(v, int | np.integer) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"RealtimeQP: {name} must be an int >= 1, got {v!r}")
+        dtype = np.dtype(dtype)
+        if dtype not in (np.float32, np.float64):
+            raise ValueError(f"RealtimeQP: dtype must be float32 or float64, got {dtype}")
+        if dtype == np.float64 and not jax.config.jax_enable_x64:
+            raise ValueError("float64 needs jax.config.update('jax_enable_x64', True) first")
+        if solver not in ("auto", "native", "xla"):
+            raise ValueError(f"RealtimeQP: solver must be auto, native or xla, got {solver!r}")
+        if solver == "auto":
+            solver = "native" if native.available() else "xla"
+        settings = qpmod.ADMMSettings() if settings is None else settings
+        self.n, self.m, self.dtype, self.solver = int(n), int(m), dtype, solver
+        self.warm_start = bool(warm_start)
+        n, m = self.n, self.m
+        sizes = np.array([n * n, n, m * n, m, m])
+        o = np.concatenate([[0], np.cumsum(sizes)])
+        self._in = np.zeros(int(o[-1]), dtype)
+        self._views = [self._in[o[i]:o[i + 1]].reshape(s) for i, s in
+                       enumerate([(n, n), (n,), (m, n), (m,), (m,)])]
+        fn = native.solve if solver == "native" else qpmod.solve
+
+        def packed(buf, prev):
+            qp = qpmod.QP(*(buf[o[i]:o[i + 1]].reshape(v.shape)
+                            for i, v in enumerate(self._views)))
+            warm = qpmod.QPState(prev[:n], prev[n:n + m], prev[n + m:n + 2 * m])
+            s = fn(qp, settings, warm)
+            tail = jnp.stack([s.prim_res, s.dual_res, s.status.astype(buf.dtype),
+                              s.polished.astype(buf.dtype)])
+            return jnp.concatenate([s.x, s.z, s.y, tail])
+
+        self._zeros = jnp.zeros(n + 2 * m + 4, dtype)
+        t0 = time.perf_counter()
+        self._exe = jax.jit(packed).lower(jnp.asarray(self._in), self._zeros).compile()
+        self.compile_s = time.perf_counter() - t0
+        jax.block_until_ready(self._exe(self._in, self._zeros))  # first run costs ms
+        self._prev = self._zeros
+
+    def reset(self) -> None:
+        """Forget the warm start (the next solve starts from zeros)."""
+        self._prev = self._zeros
+
+    def solve(self, P, q, A, l, u):
+        """Solve ``min ½xᵀPx + qᵀx  s.t.  l ≤ A x ≤ u`` (shapes (n, n), (n,), (m, n), (m,),
+        (m,); numpy broadcasting applies). Raises ValueError on a shape that does not fit."""
+        from hqp_jax import qp as qpmod
+
+        v = self._views  # item assignment: a third of np.copyto's cost
+        v[0][...] = P
+        v[1][...] = q
+        v[2][...] = A
+        v[3][...] = l
+        v[4][...] = u
+        out = self._exe(self._in, self._prev)
+        if self.warm_start:
+            self._prev = out
+        o = np.asarray(out)
+        n, m = self.n, self.m
+        k = n + 2 * m
+        return qpmod.QPSolution(o[:n], o[n:n + m], o[n + m:k], float(o[k]), float(o[k + 1]),
+                                int(o[k + 2]), bool(o[k + 3]))
+
+
 def status_ok(status: int) -> bool:
     """True when a step's status has no bit set other than none."""
     return status == cascade.OK

@@ -377,6 +377,37 @@ def solve_any(qp, settings, warm=None):
     return qpmod.solve(qp, settings, warm)
 
 
+def _realtime_latency(pp: list[dict], settings, dtype, dev, n_calls: int, sols,
+                      warmup: int) -> dict | None:
+    """The same solves through :class:`hqp_jax.realtime.RealtimeQP` (one packed array in and
+    out, cold starts as above; CPU, ADMM in XLA or the native kernel), or None. Its answers
+    are checked against the jitted call's (x to 1e-12 relative, the same status)."""
+    from hqp_jax import qp as qpmod
+    from hqp_jax import realtime
+
+    if dev.platform != "cpu" or not isinstance(settings, Native | qpmod.ADMMSettings):
+        return None
+    solver = "native" if isinstance(settings, Native) else "xla"
+    admm = settings.admm if isinstance(settings, Native) else settings
+    n, m = pp[0]["q"].shape[0], pp[0]["l"].shape[0]
+    rt = realtime.RealtimeQP(n, m, admm, solver=solver, dtype=dtype, warm_start=False)
+    args = [tuple(np.asarray(p[k], dtype) for k in ("P", "q", "A", "l", "u")) for p in pp]
+    for a, s in zip(args, sols, strict=True):
+        r = rt.solve(*a)
+        x = np.asarray(s.x)
+        if r.status != int(s.status) or np.max(np.abs(r.x - x)) > 1e-12 * (1 + np.max(np.abs(x))):
+            raise AssertionError("RealtimeQP's answer differs from the jitted solve's")
+    for i in range(warmup):
+        rt.solve(*args[i % len(args)])
+    t = np.empty(n_calls)
+    for i in range(n_calls):
+        a = args[i % len(args)]
+        t0 = time.perf_counter()
+        rt.solve(*a)
+        t[i] = time.perf_counter() - t0
+    return dict(stats_us(t), compile_s=rt.compile_s)
+
+
 def latency(kinds: dict, settings, dtype, dev, n_solves: int, refs, warmup: int = 20) -> dict:
     import jax
 
@@ -408,11 +439,12 @@ def latency(kinds: dict, settings, dtype, dev, n_solves: int, refs, warmup: int 
             jax.block_until_ready(fn(q))
             t[i] = time.perf_counter() - t0
         errs = [rel_error(p, np.asarray(s.x), p["_xref"]) for p, s in zip(probs, sols, strict=True)]
+        rt = _realtime_latency(pp, settings, dtype, dev, n_calls, sols, warmup)
         status = np.array([int(s.status) for s in sols])
         row = dict(
             n_problems=len(probs), n=shape[0], m=shape[1],
             padded=any(p["A"].shape != (shape[1], shape[0]) for p in probs),
-            compile_s=t_compile, ours=stats_us(t),
+            compile_s=t_compile, ours=stats_us(t), realtime=rt,
             solved_frac=float(np.mean(status == qpmod.SOLVED)),
             polished_frac=float(np.mean([bool(s.polished) for s in sols])),
             median_rel_err=float(np.median(errs)), max_rel_err=float(np.max(errs)),
@@ -585,9 +617,11 @@ def print_report(out: dict) -> None:
               f"polish={s['polish']} rounds={s['polish_rounds']} "
               f"polish_iters={s['polish_iters']}")
     refs = out["config"]["refs"]
-    print("\nsingle-problem latency [us] median / p99 (ours also max); accuracy of ours vs "
-          "daqp (proxsuite where daqp failed)")
+    print("\nsingle-problem latency [us] median / p99 (ours: a jitted call, also max; realtime: "
+          "hqp_jax.realtime.RealtimeQP, one array in and out); accuracy of ours vs daqp "
+          "(proxsuite where daqp failed)")
     head = f"{'kind':28s} {'n x m':>7s} {'#':>4s} {'comp s':>6s} {'ours med/p99/max':>20s}"
+    head += f" {'realtime':>13s}"
     for r in refs:
         head += f" {r:>15s}"
     head += f" {'<=1e-6':>7s} {'med err':>8s} {'solved':>6s}"
@@ -598,6 +632,9 @@ def print_report(out: dict) -> None:
                 f"{r['compile_s']:>6.1f} "
                 f"{_fmt(o['median_us']):>6s}/{_fmt(o['p99_us']):>6s}/"
                 f"{_fmt(o['max_us'], '.0f'):>6s}")
+        rt = r.get("realtime")
+        line += f" {_fmt(rt['median_us']):>6s}/{_fmt(rt['p99_us'], '.0f'):>6s}" if rt else \
+            f" {'-':>13s}"
         for name in refs:
             t = r["refs"].get(name)
             line += f" {_fmt(t['median_us']):>7s}/{_fmt(t['p99_us'], '.0f'):>7s}" if t else " -"

@@ -1,0 +1,75 @@
+"""hqp_jax.realtime.RealtimeQP (one QP shape compiled for a loop, one array in and out),
+float64. Oracle: the solver it wraps (``qp.solve`` or ``native.solve``) jitted on its own, on
+the same problems and warm starts; the comparisons are at 1e-12 (the same arithmetic in two
+compiled programs)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from qp_problems import FIELDS, small_problem
+
+from hqp_jax import native, qp, realtime
+
+pytestmark = pytest.mark.timeout(300)
+N, M = 8, 12
+
+
+def _qp(p):
+    return qp.QP(*(jnp.asarray(p[k]) for k in FIELDS))
+
+
+def _same(sol, ref):
+    x = np.asarray(ref.x)
+    assert sol.status == int(ref.status)
+    assert sol.polished == bool(ref.polished)
+    assert np.max(np.abs(sol.x - x)) <= 1e-12 * (1 + np.max(np.abs(x)))
+    for a, b in ((sol.z, ref.z), (sol.y, ref.y)):
+        b = np.asarray(b)
+        assert np.max(np.abs(a - b)) <= 1e-12 * (1 + np.max(np.abs(b)))
+    assert abs(sol.prim_res - float(ref.prim_res)) <= 1e-12
+    assert abs(sol.dual_res - float(ref.dual_res)) <= 1e-12
+
+
+@pytest.mark.parametrize("solver", ["xla", "native"])
+def test_cold_and_warm_solves_equal_the_wrapped_solver(solver):
+    if solver == "native" and not native.available():
+        pytest.skip("the native kernel does not build here")
+    settings = qp.ADMMSettings(iters=30)
+    wrapped = native.solve if solver == "native" else qp.solve
+    ref = jax.jit(lambda q, w=None: wrapped(q, settings, w))
+    p0, p1 = small_problem(0), small_problem(1)
+    rt = realtime.RealtimeQP(N, M, settings, solver=solver)
+    assert rt.solver == solver
+    r0 = ref(_qp(p0))
+    s0 = rt.solve(*(p0[k] for k in FIELDS))  # cold: zeros
+    _same(s0, r0)
+    assert s0.status == qp.SOLVED
+    # Warm: the second problem starts from the first answer.
+    s1 = rt.solve(*(p1[k] for k in FIELDS))
+    _same(s1, ref(_qp(p1), qp.QPState(r0.x, r0.z, r0.y)))
+    rt.reset()
+    _same(rt.solve(*(p1[k] for k in FIELDS)), ref(_qp(p1)))
+    cold = realtime.RealtimeQP(N, M, settings, solver=solver, warm_start=False)
+    cold.solve(*(p0[k] for k in FIELDS))
+    _same(cold.solve(*(p1[k] for k in FIELDS)), ref(_qp(p1)))
+
+
+def test_non_finite_input_and_errors():
+    rt = realtime.RealtimeQP(N, M)
+    p = small_problem(0)
+    bad = dict(p, P=p["P"].copy())
+    bad["P"][0, 1] = np.nan
+    s = rt.solve(*(bad[k] for k in FIELDS))
+    assert s.status == qp.NON_FINITE
+    assert np.all(np.isfinite(s.x)) and np.all(np.isfinite(s.y))
+    s = rt.solve(*(p[k] for k in FIELDS))  # the loop goes on from the sanitized warm start
+    assert s.status == qp.SOLVED
+    with pytest.raises(ValueError, match="broadcast"):
+        rt.solve(p["P"], p["q"], p["A"][:5], p["l"], p["u"])
+    with pytest.raises(ValueError, match="n must be"):
+        realtime.RealtimeQP(0, M)
+    with pytest.raises(ValueError, match="dtype"):
+        realtime.RealtimeQP(N, M, dtype=np.int32)
+    with pytest.raises(ValueError, match="solver"):
+        realtime.RealtimeQP(N, M, solver="osqp")
