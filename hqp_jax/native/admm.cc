@@ -429,17 +429,21 @@ class Solver {
     std::fill(E_.begin(), E_.end(), T(1));
     c_ = 1;
     if (s_.ruiz_iters <= 0) return;
-    std::copy(P_.begin(), P_.end(), Ps_.begin());
+    // Scratch copies with rows zero-padded to n4 (whole vectors, no scalar remainders; the
+    // zeros change no maximum and stay zero); setup() scales P and A again from D, E, c.
+    const int n4 = n4_;
+    std::copy(PP_.begin(), PP_.end(), RP_.begin());
     std::copy(q_.begin(), q_.end(), qs_.begin());
-    std::copy(A_.begin(), A_.end(), As_.begin());
-    T* dD = v_.data();
+    std::copy(AP_.begin(), AP_.end(), RA_.begin());
+    T* dD = v_.data();  // (n4), the padding 1
+    std::fill(dD + n, dD + n4, T(1));
     T* dE = w_.data();
     T* pmax = cx_.data();  // (n) row (= column: P~ stays exactly symmetric) maxima of |P~|
-    T* acol = aty_.data();  // (n) column maxima of |A~|
+    T* acol = aty_.data();  // (n4) column maxima of |A~| (0 on the padding)
     T* arow = cz_.data();  // (m) row maxima of |A~|
-    for (int j = 0; j < n; ++j) pmax[j] = inf_norm(&Ps_[j * n], n);
-    colmax(As_.data(), m, n, acol);
-    for (int i = 0; i < m; ++i) arow[i] = inf_norm(&As_[i * n], n);
+    for (int j = 0; j < n; ++j) pmax[j] = inf_norm(&RP_[j * n4], n4);
+    colmax(RA_.data(), m, n4, acol);
+    for (int i = 0; i < m; ++i) arow[i] = inf_norm(&RA_[i * n4], n4);
     // Each pass sweeps P~ and A~ once: scaling them and taking the maxima the next pass needs
     // in the same loop (max |fl(g a)| = fl(g max |a|) for g > 0: the cost scaling carries over
     // to the maxima exactly).
@@ -450,19 +454,19 @@ class Solver {
       for (int i = 0; i < m; ++i) dE[i] = T(1) / std::sqrt(clip_scale(arow[i]));
       T mean = 0;
       for (int i = 0; i < n; ++i) {
-        const T mx = scale_row(&Ps_[i * n], dD[i], dD, n, static_cast<T*>(nullptr));
+        const T mx = scale_row(&RP_[i * n4], dD[i], dD, n4, static_cast<T*>(nullptr));
         pmax[i] = mx;
         mean += mx;
       }
-      std::fill(acol, acol + n, T(0));
+      std::fill(acol, acol + n4, T(0));
       for (int i = 0; i < m; ++i) {
-        arow[i] = scale_row(&As_[i * n], dE[i], dD, n, acol);
+        arow[i] = scale_row(&RA_[i * n4], dE[i], dD, n4, acol);
       }
       for (int j = 0; j < n; ++j) qs_[j] *= dD[j], D_[j] *= dD[j];
       for (int i = 0; i < m; ++i) E_[i] *= dE[i];
       mean /= T(n);
       const T gamma = T(1) / clip_scale(std::max(mean, inf_norm(qs_.data(), n)));
-      for (auto& v : Ps_) v *= gamma;
+      for (auto& v : RP_) v *= gamma;
       for (int j = 0; j < n; ++j) qs_[j] *= gamma, pmax[j] *= gamma;
       c_ *= gamma;
     }
@@ -627,6 +631,7 @@ class Solver {
   // The unscaled problem as colsum operands (the residuals).
   std::vector<T> PP_ = std::vector<T>(size_t(n_) * n4_), AP_ = std::vector<T>(size_t(m_) * n4_);
   std::vector<T> AtP_ = std::vector<T>(size_t(n_) * m4_);
+  std::vector<T> RP_ = std::vector<T>(size_t(n_) * n4_), RA_ = std::vector<T>(size_t(m_) * n4_);
 };
 
 template <ffi::DataType DT>
