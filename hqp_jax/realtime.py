@@ -60,6 +60,8 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from hqp_jax import cascade, dynamics
+from hqp_jax import native as native_mod
+from hqp_jax import qp as qpmod
 from hqp_jax.controller import Controller, Params
 
 ParamsFn = Callable[[Params, jax.Array], Params]
@@ -138,8 +140,6 @@ class RealtimeController:
         if dtype == jnp.float64 and not jax.config.jax_enable_x64:
             raise ValueError("float64 needs jax.config.update('jax_enable_x64', True) first")
         if native is None:
-            from hqp_jax import native as native_mod
-
             native = (ctrl.config.warm_active_set and ctrl.config.formulation != "osf"
                       and native_mod.available())
         if native != ctrl.config.native:
@@ -292,9 +292,6 @@ class RealtimeQP:
 
     def __init__(self, n: int, m: int, settings=None, solver: str = "auto",
                  dtype=np.float64, warm_start: bool = True):
-        from hqp_jax import native
-        from hqp_jax import qp as qpmod
-
         for name, v in (("n", n), ("m", m)):
             if not isinstance(v, int | np.integer) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"RealtimeQP: {name} must be an int >= 1, got {v!r}")
@@ -306,7 +303,7 @@ class RealtimeQP:
         if solver not in ("auto", "native", "xla"):
             raise ValueError(f"RealtimeQP: solver must be auto, native or xla, got {solver!r}")
         if solver == "auto":
-            solver = "native" if native.available() else "xla"
+            solver = "native" if native_mod.available() else "xla"
         settings = qpmod.ADMMSettings() if settings is None else settings
         self.n, self.m, self.dtype, self.solver = int(n), int(m), dtype, solver
         self.warm_start = bool(warm_start)
@@ -316,7 +313,7 @@ class RealtimeQP:
         self._in = np.zeros(int(o[-1]), dtype)
         self._views = [self._in[o[i]:o[i + 1]].reshape(s) for i, s in
                        enumerate([(n, n), (n,), (m, n), (m,), (m,)])]
-        fn = native.solve if solver == "native" else qpmod.solve
+        fn = native_mod.solve if solver == "native" else qpmod.solve
 
         def packed(buf, prev):
             qp = qpmod.QP(*(buf[o[i]:o[i + 1]].reshape(v.shape)
@@ -341,8 +338,6 @@ class RealtimeQP:
     def solve(self, P, q, A, l, u):
         """Solve ``min ½xᵀPx + qᵀx  s.t.  l ≤ A x ≤ u`` (shapes (n, n), (n,), (m, n), (m,),
         (m,); numpy broadcasting applies). Raises ValueError on a shape that does not fit."""
-        from hqp_jax import qp as qpmod
-
         v = self._views  # item assignment: a third of np.copyto's cost
         v[0][...] = P
         v[1][...] = q

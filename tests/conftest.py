@@ -97,7 +97,7 @@ class Offloaded(pytest.Item):
 
 def _timeout(item) -> float:
     m = item.get_closest_marker("timeout")
-    return float(m.args[0]) if m is not None and m.args else 600.0
+    return float(m.args[0]) if m is not None and m.args else float(item.config.getini("timeout"))
 
 
 def _offload_job(nodeids, timeout):

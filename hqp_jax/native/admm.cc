@@ -115,31 +115,6 @@ void cho_inverse(const T* L, T* X, int k) {
   }
 }
 
-// out = M v for the (rows, cols) row-major M; four rows at a time share each load of v (four
-// independent accumulator chains), each out[i] summed in dot4()'s lane order.
-template <typename T>
-void matvec(const T* __restrict M, const T* __restrict v, T* __restrict out, int rows,
-            int cols) {
-  using L = hqp_native::Lanes<T>;
-  const int c4 = cols & ~3;
-  int i = 0;
-  for (; i + 4 <= rows; i += 4) {
-    const T* r0 = M + i * cols;
-    typename L::V s[4] = {};
-    for (int j = 0; j < c4; j += 4) {
-      const typename L::V x = L::load(v + j);
-      for (int b = 0; b < 4; ++b) s[b] += L::load(r0 + b * cols + j) * x;
-    }
-    for (int b = 0; b < 4; ++b) {
-      T t = L::sum(s[b]);
-      const T* r = r0 + b * cols;
-      for (int j = c4; j < cols; ++j) t += r[j] * v[j];
-      out[i + b] = t;
-    }
-  }
-  for (; i < rows; ++i) out[i] = dot4(M + i * cols, v, cols);
-}
-
 // out[0:4B] = sum_j v[j] Mt[j, 0:4B] (j < k) for the (k, stride) row-major Mt whose rows are
 // zero-padded to stride = 4B: the product M v of M = Mt' as a sum of its columns, the 4B outputs
 // held in B vector registers (no horizontal sums). With B <= 4 the even and odd j go to two
@@ -203,12 +178,13 @@ void pad_rows(const T* M, int rows, int cols, int stride, T* out) {
   }
 }
 
-// out (cols, rows) = M' for the (rows, cols) row-major M: products with M' become dot
-// products over contiguous rows (an axpy form re-reads and re-writes its output per row).
+// (cols, stride) row-major M' of the (rows, cols) row-major M, each row zero-padded: the
+// colsum operand of the product M v.
 template <typename T>
-void transpose(const T* M, int rows, int cols, T* out) {
+void transpose_padded(const T* M, int rows, int cols, int stride, T* out) {
+  std::fill(out, out + size_t(cols) * stride, T(0));
   for (int i = 0; i < rows; ++i)
-    for (int j = 0; j < cols; ++j) out[j * rows + i] = M[i * cols + j];
+    for (int j = 0; j < cols; ++j) out[j * stride + i] = M[i * cols + j];
 }
 
 // out[j] = max_i |M[i, j]| of the (rows, cols) row-major M (0 when rows = 0).
@@ -336,10 +312,9 @@ class Solver {
         P_[i * n + j] = ok ? T(0.5) * (P[i * n + j] + P[j * n + i]) : T(i == j);
     for (int i = 0; i < n; ++i) q_[i] = ok ? q[i] : T(0);
     for (int i = 0; i < m * n; ++i) A_[i] = ok ? A[i] : T(0);
-    transpose(A_.data(), m, n, At_.data());
     pad_rows(P_.data(), n, n, n4_, PP_.data());
     pad_rows(A_.data(), m, n, n4_, AP_.data());
-    pad_rows(At_.data(), n, m, m4_, AtP_.data());
+    transpose_padded(A_.data(), m, n, m4_, AtP_.data());
     for (int i = 0; i < m; ++i) {
       l_[i] = ok ? l[i] : -inf;
       u_[i] = ok ? u[i] : inf;
@@ -480,7 +455,6 @@ class Solver {
     for (int j = 0; j < n; ++j) qs_[j] = c_ * D_[j] * q_[j];
     for (int i = 0; i < m; ++i)
       for (int j = 0; j < n; ++j) As_[i * n + j] = E_[i] * A_[i * n + j] * D_[j];
-    transpose(As_.data(), m, n, Ast_.data());
     const T inf = std::numeric_limits<T>::infinity();
     for (int i = 0; i < m; ++i) {
       const bool li = l_[i] <= T(-kInfBound), ui = u_[i] >= T(kInfBound);
@@ -500,7 +474,7 @@ class Solver {
     // sums the rows of A~, K^-1 r those of K^-1 (symmetric), A~ x^ those of A~'.
     pad_rows(As_.data(), m, n, n4_, AsP_.data());
     pad_rows(Kinv_.data(), n, n, n4_, KinvP_.data());
-    pad_rows(Ast_.data(), n, m, m4_, AstP_.data());
+    transpose_padded(As_.data(), m, n, m4_, AstP_.data());
   }
 
   void step() {  // one over-relaxed ADMM iteration on the scaled state (qp._step)
@@ -591,12 +565,12 @@ class Solver {
       ny = std::max(ny, std::abs(d));
       support += (ui ? T(0) : u_[i]) * std::max(d, T(0)) + (li ? T(0) : l_[i]) * std::min(d, T(0));
     }
-    matvec(At_.data(), dy, aty_.data(), n, m);
+    colsum(AP_.data(), n4_, dy, m, aty_.data());  // A' dy
     const T eps_p = T(s_.eps_prim_inf) * ny;
     *pinf = ny > tiny && inf_norm(aty_.data(), n) <= eps_p && support <= -eps_p;
     const T nx = inf_norm(dx, n);
     const T eps_d = T(s_.eps_dual_inf) * nx;
-    matvec(A_.data(), dx, ax_.data(), m, n);
+    colsum(AtP_.data(), m4_, dx, n, ax_.data());  // A dx
     bool rows_ok = true;
     for (int i = 0; i < m; ++i) {
       const bool li = l_[i] <= T(-kInfBound), ui = u_[i] >= T(kInfBound);
@@ -604,7 +578,7 @@ class Solver {
       if (li && ui) continue;
       rows_ok &= ui ? a >= -eps_d : (li ? a <= eps_d : std::abs(a) <= eps_d);
     }
-    matvec(P_.data(), dx, px_.data(), n, n);
+    colsum(PP_.data(), n4_, dx, n, px_.data());  // P dx
     T qdx = 0;
     for (int j = 0; j < n; ++j) qdx += q_[j] * dx[j];
     *dinf = nx > tiny && inf_norm(px_.data(), n) <= eps_d && qdx <= -eps_d && rows_ok;
@@ -621,7 +595,6 @@ class Solver {
   std::vector<T> Kp_ = std::vector<T>(size_t(n_) * n_), Kinv_ = std::vector<T>(size_t(n_) * n_);
   std::vector<T> wt_ = std::vector<T>(m_), rinv_ = std::vector<T>(m_);
   std::vector<T> kpinvd_ = std::vector<T>(n_);  // 1 / diag of the polish factor
-  std::vector<T> At_ = std::vector<T>(size_t(m_) * n_), Ast_ = std::vector<T>(size_t(m_) * n_);
   std::vector<T> cx_ = std::vector<T>(n_), cz_ = std::vector<T>(m_), cy_ = std::vector<T>(m_);
   // The iteration's padded operands (setup) and work vectors (step): rows of n4_ / m4_.
   int n4_ = (n_ + 3) & ~3, m4_ = (m_ + 3) & ~3;
