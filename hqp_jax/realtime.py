@@ -261,16 +261,16 @@ class RealtimeController:
 
 
 class RealtimeQP:
-    """One QP shape ahead-of-time compiled for a real-time loop, one array in and one out.
+    """One QP shape prepared once for a real-time loop: one array in and one out.
 
     A jitted call's Python dispatch grows with its arrays: on the dev CPU ~7 µs for five
     inputs and one output, ~15 µs for the seven outputs of a :class:`~hqp_jax.qp.QPSolution`,
     paid on every standalone solve. Here the problem is copied into one preallocated input
-    vector ``[P (n n), q (n), A (m n), l (m), u (m)]`` and the compiled solve returns one
-    vector ``[x (n), z (m), y (m), prim_res, dual_res, status, polished]``, which also warm
-    starts the next call (``warm_start=True``) without leaving the device::
+    vector ``[P (n n), q (n), A (m n), l (m), u (m)]`` and the solve returns one vector
+    ``[x (n), z (m), y (m), prim_res, dual_res, status, polished]``, which also warm starts
+    the next call (``warm_start=True``)::
 
-        rt = RealtimeQP(n, m)                  # compiles once (float64)
+        rt = RealtimeQP(n, m)                  # builds / compiles once (float64)
         for each tick:
             sol = rt.solve(P, q, A, l, u)      # numpy views, valid until the next solve
             use(sol.x)
@@ -278,9 +278,17 @@ class RealtimeQP:
     Args:
         n, m: variables and constraint rows (Python ints >= 1).
         settings: static :class:`~hqp_jax.qp.ADMMSettings`.
-        solver: ``"native"`` (:func:`hqp_jax.native.solve`), ``"xla"``
-            (:func:`hqp_jax.qp.solve`) or ``"auto"``: native where its kernel builds.
-        dtype: float64 (needs ``jax_enable_x64``) or float32.
+        solver: which solve runs; all three give the answers of :func:`hqp_jax.qp.solve`'s
+            algorithm, the first two bit for bit the same:
+
+            * ``"direct"``: the C++ kernel's plain C entry (:func:`hqp_jax.native.packed_c`)
+              through ctypes, on numpy buffers: no XLA dispatch (~5–7 µs less per solve).
+            * ``"native"``: the same kernel as an XLA custom call, AOT-compiled with
+              :func:`jax.jit` (:func:`hqp_jax.native.solve_packed`): the output stays a JAX
+              array on the device between solves.
+            * ``"xla"``: :func:`hqp_jax.qp.solve` AOT-compiled (no native kernel needed).
+            * ``"auto"`` (default): ``"direct"`` where the kernel builds, else ``"xla"``.
+        dtype: float64 (needs ``jax_enable_x64`` except for ``"direct"``) or float32.
         warm_start: start each solve from the previous answer (zeros after :meth:`reset`);
             ``False``: every solve starts cold, as ``qp.solve(problem, settings)``.
 
@@ -290,6 +298,8 @@ class RealtimeQP:
     non-finite data gives ``status == NON_FINITE`` and a finite output, never NaN.
     """
 
+    SOLVERS = ("auto", "direct", "native", "xla")
+
     def __init__(self, n: int, m: int, settings=None, solver: str = "auto",
                  dtype=np.float64, warm_start: bool = True):
         for name, v in (("n", n), ("m", m)):
@@ -298,12 +308,12 @@ class RealtimeQP:
         dtype = np.dtype(dtype)
         if dtype not in (np.float32, np.float64):
             raise ValueError(f"RealtimeQP: dtype must be float32 or float64, got {dtype}")
-        if dtype == np.float64 and not jax.config.jax_enable_x64:
-            raise ValueError("float64 needs jax.config.update('jax_enable_x64', True) first")
-        if solver not in ("auto", "native", "xla"):
-            raise ValueError(f"RealtimeQP: solver must be auto, native or xla, got {solver!r}")
+        if solver not in self.SOLVERS:
+            raise ValueError(f"RealtimeQP: solver must be one of {self.SOLVERS}, got {solver!r}")
         if solver == "auto":
-            solver = "native" if native_mod.available() else "xla"
+            solver = "direct" if native_mod.available() else "xla"
+        if dtype == np.float64 and solver != "direct" and not jax.config.jax_enable_x64:
+            raise ValueError("float64 needs jax.config.update('jax_enable_x64', True) first")
         settings = qpmod.ADMMSettings() if settings is None else settings
         self.n, self.m, self.dtype, self.solver = int(n), int(m), dtype, solver
         self.warm_start = bool(warm_start)
@@ -313,27 +323,39 @@ class RealtimeQP:
         self._in = np.zeros(int(o[-1]), dtype)
         self._views = [self._in[o[i]:o[i + 1]].reshape(s) for i, s in
                        enumerate([(n, n), (n,), (m, n), (m,), (m,)])]
-        fn = native_mod.solve if solver == "native" else qpmod.solve
-
-        def packed(buf, prev):
-            qp = qpmod.QP(*(buf[o[i]:o[i + 1]].reshape(v.shape)
-                            for i, v in enumerate(self._views)))
-            warm = qpmod.QPState(prev[:n], prev[n:n + m], prev[n + m:n + 2 * m])
-            s = fn(qp, settings, warm)
-            tail = jnp.stack([s.prim_res, s.dual_res, s.status.astype(buf.dtype),
-                              s.polished.astype(buf.dtype)])
-            return jnp.concatenate([s.x, s.z, s.y, tail])
-
-        self._zeros = jnp.zeros(n + 2 * m + 4, dtype)
+        k = n + 2 * m + 4
         t0 = time.perf_counter()
-        self._exe = jax.jit(packed).lower(jnp.asarray(self._in), self._zeros).compile()
+        if solver == "direct":
+            self._c = native_mod.packed_c(dtype)
+            self._settings = native_mod.settings_array(settings)
+            # out and the warm start alternate between two buffers (the answer of one solve
+            # warm starts the next); a third stays zero for cold starts.
+            self._bufs = [np.zeros(k, dtype), np.zeros(k, dtype)]
+            self._zeros = np.zeros(k, dtype)
+            self._addr = [b.ctypes.data for b in (self._in, self._settings, self._zeros,
+                                                  *self._bufs)]
+        else:
+            def packed_xla(buf, prev):
+                qp = qpmod.QP(*(buf[o[i]:o[i + 1]].reshape(v.shape)
+                                for i, v in enumerate(self._views)))
+                warm = qpmod.QPState(prev[:n], prev[n:n + m], prev[n + m:n + 2 * m])
+                s = qpmod.solve(qp, settings, warm)
+                tail = jnp.stack([s.prim_res, s.dual_res, s.status.astype(buf.dtype),
+                                  s.polished.astype(buf.dtype)])
+                return jnp.concatenate([s.x, s.z, s.y, tail])
+
+            packed = (functools.partial(native_mod.solve_packed, n=n, m=m, settings=settings)
+                      if solver == "native" else packed_xla)
+            self._zeros = jnp.zeros(k, dtype)
+            self._exe = jax.jit(packed).lower(jnp.asarray(self._in), self._zeros).compile()
+            jax.block_until_ready(self._exe(self._in, self._zeros))  # first run costs ms
         self.compile_s = time.perf_counter() - t0
-        jax.block_until_ready(self._exe(self._in, self._zeros))  # first run costs ms
-        self._prev = self._zeros
+        self.reset()
 
     def reset(self) -> None:
         """Forget the warm start (the next solve starts from zeros)."""
         self._prev = self._zeros
+        self._next = 0  # direct: the buffer the next answer goes to
 
     def solve(self, P, q, A, l, u):
         """Solve ``min ½xᵀPx + qᵀx  s.t.  l ≤ A x ≤ u`` (shapes (n, n), (n,), (m, n), (m,),
@@ -344,14 +366,25 @@ class RealtimeQP:
         v[2][...] = A
         v[3][...] = l
         v[4][...] = u
-        out = self._exe(self._in, self._prev)
-        if self.warm_start:
-            self._prev = out
-        o = np.asarray(out)
+        if self.solver == "direct":
+            a_in, a_set, a_zero = self._addr[:3]
+            i = self._next
+            o = self._bufs[i]
+            prev = self._addr[4 - i] if self.warm_start and self._prev is not self._zeros \
+                else a_zero
+            self._c(a_in, prev, self._addr[3 + i], self.n, self.m, a_set)
+            if self.warm_start:
+                self._prev, self._next = o, 1 - i
+        else:
+            out = self._exe(self._in, self._prev)
+            if self.warm_start:
+                self._prev = out
+            o = np.asarray(out)
         n, m = self.n, self.m
         k = n + 2 * m
-        return qpmod.QPSolution(o[:n], o[n:n + m], o[n + m:k], float(o[k]), float(o[k + 1]),
-                                int(o[k + 2]), bool(o[k + 3]))
+        prim, dual, status, polished = o[k:].tolist()
+        return qpmod.QPSolution(o[:n], o[n:n + m], o[n + m:k], prim, dual, int(status),
+                                bool(polished))
 
 
 def status_ok(status: int) -> bool:

@@ -378,16 +378,19 @@ def solve_any(qp, settings, warm=None):
 
 
 def _realtime_latency(pp: list[dict], settings, dtype, dev, n_calls: int, sols,
-                      warmup: int) -> dict | None:
+                      warmup: int, direct: bool = False) -> dict | None:
     """The same solves through :class:`hqp_jax.realtime.RealtimeQP` (one packed array in and
-    out, cold starts as above; CPU, ADMM in XLA or the native kernel), or None. Its answers
-    are checked against the jitted call's (x to 1e-12 relative, the same status)."""
+    out, cold starts as above; CPU, ADMM in XLA or the native kernel: jitted, or with
+    ``direct`` its C entry through ctypes), or None. Its answers are checked against the
+    jitted call's (x to 1e-12 relative, the same status)."""
     from hqp_jax import qp as qpmod
     from hqp_jax import realtime
 
     if dev.platform != "cpu" or not isinstance(settings, Native | qpmod.ADMMSettings):
         return None
-    solver = "native" if isinstance(settings, Native) else "xla"
+    if direct and not isinstance(settings, Native):
+        return None
+    solver = ("direct" if direct else "native") if isinstance(settings, Native) else "xla"
     admm = settings.admm if isinstance(settings, Native) else settings
     n, m = pp[0]["q"].shape[0], pp[0]["l"].shape[0]
     rt = realtime.RealtimeQP(n, m, admm, solver=solver, dtype=dtype, warm_start=False)
@@ -440,11 +443,12 @@ def latency(kinds: dict, settings, dtype, dev, n_solves: int, refs, warmup: int 
             t[i] = time.perf_counter() - t0
         errs = [rel_error(p, np.asarray(s.x), p["_xref"]) for p, s in zip(probs, sols, strict=True)]
         rt = _realtime_latency(pp, settings, dtype, dev, n_calls, sols, warmup)
+        direct = _realtime_latency(pp, settings, dtype, dev, n_calls, sols, warmup, direct=True)
         status = np.array([int(s.status) for s in sols])
         row = dict(
             n_problems=len(probs), n=shape[0], m=shape[1],
             padded=any(p["A"].shape != (shape[1], shape[0]) for p in probs),
-            compile_s=t_compile, ours=stats_us(t), realtime=rt,
+            compile_s=t_compile, ours=stats_us(t), realtime=rt, direct=direct,
             solved_frac=float(np.mean(status == qpmod.SOLVED)),
             polished_frac=float(np.mean([bool(s.polished) for s in sols])),
             median_rel_err=float(np.median(errs)), max_rel_err=float(np.max(errs)),
@@ -618,10 +622,11 @@ def print_report(out: dict) -> None:
               f"polish_iters={s['polish_iters']}")
     refs = out["config"]["refs"]
     print("\nsingle-problem latency [us] median / p99 (ours: a jitted call, also max; realtime: "
-          "hqp_jax.realtime.RealtimeQP, one array in and out); accuracy of ours vs daqp "
-          "(proxsuite where daqp failed)")
+          "hqp_jax.realtime.RealtimeQP, one array in and out, jitted; direct: RealtimeQP's C "
+          "entry through ctypes, no XLA); accuracy of ours vs daqp (proxsuite where daqp "
+          "failed)")
     head = f"{'kind':28s} {'n x m':>7s} {'#':>4s} {'comp s':>6s} {'ours med/p99/max':>20s}"
-    head += f" {'realtime':>13s}"
+    head += f" {'realtime':>13s} {'direct':>13s}"
     for r in refs:
         head += f" {r:>15s}"
     head += f" {'<=1e-6':>7s} {'med err':>8s} {'solved':>6s}"
@@ -632,9 +637,10 @@ def print_report(out: dict) -> None:
                 f"{r['compile_s']:>6.1f} "
                 f"{_fmt(o['median_us']):>6s}/{_fmt(o['p99_us']):>6s}/"
                 f"{_fmt(o['max_us'], '.0f'):>6s}")
-        rt = r.get("realtime")
-        line += f" {_fmt(rt['median_us']):>6s}/{_fmt(rt['p99_us'], '.0f'):>6s}" if rt else \
-            f" {'-':>13s}"
+        for col in ("realtime", "direct"):
+            rt = r.get(col)
+            line += f" {_fmt(rt['median_us']):>6s}/{_fmt(rt['p99_us'], '.0f'):>6s}" if rt else \
+                f" {'-':>13s}"
         for name in refs:
             t = r["refs"].get(name)
             line += f" {_fmt(t['median_us']):>7s}/{_fmt(t['p99_us'], '.0f'):>7s}" if t else " -"

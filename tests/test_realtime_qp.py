@@ -1,7 +1,7 @@
 """hqp_jax.realtime.RealtimeQP (one QP shape compiled for a loop, one array in and out),
-float64. Oracle: the solver it wraps (``qp.solve`` or ``native.solve``) jitted on its own, on
-the same problems and warm starts; the comparisons are at 1e-12 (the same arithmetic in two
-compiled programs)."""
+float64. Oracle: the solver it wraps (``qp.solve``, or ``native.solve`` for the native kernel's
+XLA and direct C entries) jitted on its own, on the same problems and warm starts; the
+comparisons are at 1e-12 (the same arithmetic in two compiled programs)."""
 
 import jax
 import jax.numpy as jnp
@@ -31,12 +31,12 @@ def _same(sol, ref):
     assert abs(sol.dual_res - float(ref.dual_res)) <= 1e-12
 
 
-@pytest.mark.parametrize("solver", ["xla", "native"])
+@pytest.mark.parametrize("solver", ["xla", "native", "direct"])
 def test_cold_and_warm_solves_equal_the_wrapped_solver(solver):
-    if solver == "native" and not native.available():
+    if solver != "xla" and not native.available():
         pytest.skip("the native kernel does not build here")
     settings = qp.ADMMSettings(iters=30)
-    wrapped = native.solve if solver == "native" else qp.solve
+    wrapped = qp.solve if solver == "xla" else native.solve
     ref = jax.jit(lambda q, w=None: wrapped(q, settings, w))
     p0, p1 = small_problem(0), small_problem(1)
     rt = realtime.RealtimeQP(N, M, settings, solver=solver)
@@ -47,7 +47,11 @@ def test_cold_and_warm_solves_equal_the_wrapped_solver(solver):
     assert s0.status == qp.SOLVED
     # Warm: the second problem starts from the first answer.
     s1 = rt.solve(*(p1[k] for k in FIELDS))
-    _same(s1, ref(_qp(p1), qp.QPState(r0.x, r0.z, r0.y)))
+    r1 = ref(_qp(p1), qp.QPState(r0.x, r0.z, r0.y))
+    _same(s1, r1)
+    # A third solve warm starts from the second answer (direct: its buffers alternate).
+    s2 = rt.solve(*(p0[k] for k in FIELDS))
+    _same(s2, ref(_qp(p0), qp.QPState(r1.x, r1.z, r1.y)))
     rt.reset()
     _same(rt.solve(*(p1[k] for k in FIELDS)), ref(_qp(p1)))
     cold = realtime.RealtimeQP(N, M, settings, solver=solver, warm_start=False)
@@ -55,8 +59,11 @@ def test_cold_and_warm_solves_equal_the_wrapped_solver(solver):
     _same(cold.solve(*(p1[k] for k in FIELDS)), ref(_qp(p1)))
 
 
-def test_non_finite_input_and_errors():
-    rt = realtime.RealtimeQP(N, M)
+@pytest.mark.parametrize("solver", ["xla", "direct"])
+def test_non_finite_input_and_errors(solver):
+    if solver == "direct" and not native.available():
+        pytest.skip("the native kernel does not build here")
+    rt = realtime.RealtimeQP(N, M, solver=solver)
     p = small_problem(0)
     bad = dict(p, P=p["P"].copy())
     bad["P"][0, 1] = np.nan
@@ -73,3 +80,17 @@ def test_non_finite_input_and_errors():
         realtime.RealtimeQP(N, M, dtype=np.int32)
     with pytest.raises(ValueError, match="solver"):
         realtime.RealtimeQP(N, M, solver="osqp")
+
+
+def test_direct_float32_equals_the_native_custom_call():
+    """float32: the direct C entry and the XLA custom call run the same kernel, bit for bit."""
+    if not native.available():
+        pytest.skip("the native kernel does not build here")
+    a = realtime.RealtimeQP(N, M, solver="direct", dtype=np.float32)
+    b = realtime.RealtimeQP(N, M, solver="native", dtype=np.float32)
+    for i in range(3):
+        p = small_problem(i)
+        sa, sb = a.solve(*(p[k] for k in FIELDS)), b.solve(*(p[k] for k in FIELDS))
+        assert sa.x.dtype == np.float32
+        for u, v in zip(sa, sb, strict=True):
+            np.testing.assert_array_equal(u, v)

@@ -51,7 +51,7 @@ import numpy as np
 from hqp_jax import qp as qpmod
 
 __all__ = ["NativeBuildError", "active_set_solve", "available", "build", "gram_schmidt",
-           "solve"]
+           "packed_c", "settings_array", "solve", "solve_packed"]
 
 _SOURCES = tuple(Path(__file__).with_name(f) for f in ("admm.cc", "active_set.cc",
                                                         "nullspace.cc"))
@@ -118,9 +118,36 @@ def build() -> Path:
                       ("hqp_active_set_f64", so.HqpActiveSetF64),
                       ("hqp_active_set_f32", so.HqpActiveSetF32),
                       ("hqp_null_basis_f64", so.HqpNullBasisF64),
-                      ("hqp_null_basis_f32", so.HqpNullBasisF32)):
+                      ("hqp_null_basis_f32", so.HqpNullBasisF32),
+                      ("hqp_admm_packed_f64", so.HqpAdmmPackedF64),
+                      ("hqp_admm_packed_f32", so.HqpAdmmPackedF32)):
         jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(sym), platform="cpu")
     return lib
+
+
+@functools.cache
+def packed_c(dtype) -> ctypes._CFuncPtr:
+    """The kernel's plain C entry for one packed problem (float64 or float32), via ctypes.
+
+    ``f(buf, prev, out, n, m, settings)`` with the addresses of C-contiguous arrays ``buf``
+    (``n n + n + m n + 2 m``), ``prev`` and ``out`` (``n + 2 m + 4``) of ``dtype`` and of
+    :func:`settings_array`'s float64 vector; it returns 0, or 1 for ``n`` or ``m`` below 1. The
+    same packing and numbers as :func:`solve_packed`, with no XLA dispatch; the GIL is
+    released during the call. The caller owns the buffers' lengths: nothing checks them here
+    (:class:`hqp_jax.realtime.RealtimeQP` does, once, at construction).
+    """
+    so = ctypes.CDLL(str(build()))
+    name = {np.dtype(np.float64): "hqp_admm_packed_c_f64",
+            np.dtype(np.float32): "hqp_admm_packed_c_f32"}[np.dtype(dtype)]
+    f = getattr(so, name)
+    f.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int64] * 2 + [ctypes.c_void_p]
+    f.restype = ctypes.c_int
+    return f
+
+
+def settings_array(settings: qpmod.ADMMSettings) -> np.ndarray:
+    """The 16 settings of the C entry :func:`packed_c`, in the kernel's order, as float64."""
+    return np.array(list(_attrs(settings).values()), np.float64)
 
 
 def available() -> bool:
@@ -192,6 +219,36 @@ def solve(qp: qpmod.QP, settings: qpmod.ADMMSettings = _DEFAULT,
         NativeBuildError: the kernel could not be built on this machine.
     """
     return _solve(settings, qp, warm)
+
+
+def solve_packed(buf: jax.Array, prev: jax.Array, n: int, m: int,
+                 settings: qpmod.ADMMSettings = _DEFAULT) -> jax.Array:
+    """:func:`solve` on one packed problem, for :class:`hqp_jax.realtime.RealtimeQP`.
+
+    Args:
+        buf: ``[P (n n), q (n), A (m n), l (m), u (m)]``, row-major, float32 or float64.
+        prev: the warm start ``[x (n), z (m), y (m), …]`` of length ``n + 2 m + 4`` (what a
+            previous call returned; its last four entries are not read).
+        n, m: variables and constraint rows (static ints).
+        settings: static :class:`~hqp_jax.qp.ADMMSettings`.
+
+    Returns:
+        ``[x (n), z (m), y (m), prim_res, dual_res, status, polished]`` (length ``n + 2 m + 4``,
+        the status and the polished flag as values of the float dtype): the same numbers as
+        :func:`solve` on the unpacked problem, with no XLA slicing or concatenation around the
+        kernel. Forward only (no derivative rule), one problem per call (no ``vmap``).
+    """
+    build()
+    buf, prev = jnp.asarray(buf), jnp.asarray(prev)
+    k = n + 2 * m + 4
+    if (buf.ndim != 1 or prev.shape != (k,) or buf.shape[0] != n * n + n + m * n + 2 * m
+            or buf.dtype != prev.dtype or buf.dtype not in (jnp.float32, jnp.float64)):
+        raise ValueError(f"solve_packed: buf ({n * n + n + m * n + 2 * m},) and prev ({k},) of "
+                         f"one float dtype, got {buf.shape} {buf.dtype}, {prev.shape} "
+                         f"{prev.dtype}")
+    name = "hqp_admm_packed_f64" if buf.dtype == jnp.float64 else "hqp_admm_packed_f32"
+    call = jax.ffi.ffi_call(name, jax.ShapeDtypeStruct((k,), buf.dtype))
+    return call(buf, prev, n=np.int64(n), m=np.int64(m), **_attrs(settings))
 
 
 def active_set_solve(

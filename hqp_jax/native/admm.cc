@@ -648,23 +648,62 @@ ffi::Error AdmmImpl(ffi::Buffer<DT> P, ffi::Buffer<DT> q, ffi::Buffer<DT> A, ffi
   return ffi::Error::Success();
 }
 
-#define HQP_BIND(DT)                                                                          \
-  ffi::Ffi::Bind()                                                                            \
-      .Arg<ffi::Buffer<DT>>()                                                                 \
-      .Arg<ffi::Buffer<DT>>()                                                                 \
-      .Arg<ffi::Buffer<DT>>()                                                                 \
-      .Arg<ffi::Buffer<DT>>()                                                                 \
-      .Arg<ffi::Buffer<DT>>()                                                                 \
-      .Arg<ffi::Buffer<DT>>()                                                                 \
-      .Arg<ffi::Buffer<DT>>()                                                                 \
-      .Arg<ffi::Buffer<DT>>()                                                                 \
-      .Ret<ffi::Buffer<DT>>()                                                                 \
-      .Ret<ffi::Buffer<DT>>()                                                                 \
-      .Ret<ffi::Buffer<DT>>()                                                                 \
-      .Ret<ffi::Buffer<DT>>()                                                                 \
-      .Ret<ffi::Buffer<DT>>()                                                                 \
-      .Ret<ffi::Buffer<ffi::S32>>()                                                           \
-      .Ret<ffi::Buffer<ffi::S32>>()                                                           \
+// RealtimeQP's entries: one packed problem buf = [P (n n), q (n), A (m n), l (m), u (m)] and
+// one packed warm start / answer [x (n), z (m), y (m), prim, dual, status, polished] (the
+// status and the polished flag as values of T). One problem per call (no batch dims), on a
+// workspace per thread and entry kept while (n, m, settings) stay the same.
+template <typename T>
+void solve_packed(const T* buf, const T* prev, T* out, int n, int m, const Settings& s) {
+  thread_local std::unique_ptr<Solver<T>> cache;
+  if (!cache || !cache->matches(n, m, s)) cache = std::make_unique<Solver<T>>(n, m, s);
+  const T* q = buf + n * n;
+  const T* A = q + n;
+  const T* l = A + m * n;
+  const T* u = l + m;
+  const int k = n + 2 * m;
+  int32_t status = 0, polished = 0;
+  cache->solve(buf, q, A, l, u, prev, prev + n, prev + n + m, out, out + n, out + n + m,
+               out + k, out + k + 1, &status, &polished);
+  out[k + 2] = T(status);
+  out[k + 3] = T(polished);
+}
+
+// The XLA FFI form (hqp_jax.native.solve_packed): the compiled call is this kernel alone,
+// with no XLA slicing or concatenation around it.
+template <ffi::DataType DT>
+ffi::Error AdmmPackedImpl(ffi::Buffer<DT> buf, ffi::Buffer<DT> prev, ffi::ResultBuffer<DT> out,
+                          int64_t n64, int64_t m64, int64_t iters, int64_t ruiz_iters,
+                          int64_t polish, int64_t polish_iters, int64_t polish_rounds,
+                          double rho, double rho_eq_scale, double rho_min, double sigma,
+                          double alpha, double polish_rho, double polish_delta, double eps_abs,
+                          double eps_rel, double eps_prim_inf, double eps_dual_inf) {
+  const int n = int(n64), m = int(m64);
+  const int64_t k = n + 2 * int64_t(m);
+  if (n < 1 || m < 1 || buf.element_count() != int64_t(n) * n + n + int64_t(m) * n + 2 * m ||
+      prev.element_count() != k + 4 || out->element_count() != k + 4)
+    return ffi::Error::InvalidArgument("hqp_admm_packed: buffer sizes do not match (n, m)");
+  const Settings s{iters,  ruiz_iters,   polish,  polish_iters, polish_rounds, rho,
+                   rho_eq_scale, rho_min, sigma, alpha,        polish_rho,    polish_delta,
+                   eps_abs, eps_rel, eps_prim_inf, eps_dual_inf};
+  solve_packed(buf.typed_data(), prev.typed_data(), out->typed_data(), n, m, s);
+  return ffi::Error::Success();
+}
+
+// The plain C form (hqp_jax.native.DirectQP, through ctypes: no XLA dispatch). settings:
+// the 16 numbers of Settings in its order, the five counts as doubles. Returns 0, or 1 for
+// sizes below 1 (the caller owns the buffers' lengths).
+template <typename T>
+int solve_packed_c(const T* buf, const T* prev, T* out, int64_t n, int64_t m,
+                   const double* st) {
+  if (n < 1 || m < 1) return 1;
+  const Settings s{int64_t(st[0]), int64_t(st[1]), int64_t(st[2]), int64_t(st[3]),
+                   int64_t(st[4]), st[5],  st[6],  st[7],  st[8],  st[9],  st[10], st[11],
+                   st[12], st[13], st[14], st[15]};
+  solve_packed(buf, prev, out, int(n), int(m), s);
+  return 0;
+}
+
+#define HQP_SETTINGS_ATTRS                                                                    \
       .Attr<int64_t>("iters")                                                                 \
       .Attr<int64_t>("ruiz_iters")                                                            \
       .Attr<int64_t>("polish")                                                                \
@@ -682,7 +721,50 @@ ffi::Error AdmmImpl(ffi::Buffer<DT> P, ffi::Buffer<DT> q, ffi::Buffer<DT> A, ffi
       .Attr<double>("eps_prim_inf")                                                           \
       .Attr<double>("eps_dual_inf")
 
+#define HQP_PACKED_BIND(DT)                                                                   \
+  ffi::Ffi::Bind()                                                                            \
+      .Arg<ffi::Buffer<DT>>()                                                                 \
+      .Arg<ffi::Buffer<DT>>()                                                                 \
+      .Ret<ffi::Buffer<DT>>()                                                                 \
+      .Attr<int64_t>("n")                                                                     \
+      .Attr<int64_t>("m") HQP_SETTINGS_ATTRS
+
+#define HQP_BIND(DT)                                                                          \
+  ffi::Ffi::Bind()                                                                            \
+      .Arg<ffi::Buffer<DT>>()                                                                 \
+      .Arg<ffi::Buffer<DT>>()                                                                 \
+      .Arg<ffi::Buffer<DT>>()                                                                 \
+      .Arg<ffi::Buffer<DT>>()                                                                 \
+      .Arg<ffi::Buffer<DT>>()                                                                 \
+      .Arg<ffi::Buffer<DT>>()                                                                 \
+      .Arg<ffi::Buffer<DT>>()                                                                 \
+      .Arg<ffi::Buffer<DT>>()                                                                 \
+      .Ret<ffi::Buffer<DT>>()                                                                 \
+      .Ret<ffi::Buffer<DT>>()                                                                 \
+      .Ret<ffi::Buffer<DT>>()                                                                 \
+      .Ret<ffi::Buffer<DT>>()                                                                 \
+      .Ret<ffi::Buffer<DT>>()                                                                 \
+      .Ret<ffi::Buffer<ffi::S32>>()                                                           \
+      .Ret<ffi::Buffer<ffi::S32>>() HQP_SETTINGS_ATTRS
+
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(HqpAdmmF64, AdmmImpl<ffi::F64>, HQP_BIND(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(HqpAdmmF32, AdmmImpl<ffi::F32>, HQP_BIND(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(HqpAdmmPackedF64, AdmmPackedImpl<ffi::F64>, HQP_PACKED_BIND(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(HqpAdmmPackedF32, AdmmPackedImpl<ffi::F32>, HQP_PACKED_BIND(ffi::F32));
+
+extern "C" {
+__attribute__((visibility("default"))) int hqp_admm_packed_c_f64(const double* buf,
+                                                                 const double* prev,
+                                                                 double* out, int64_t n,
+                                                                 int64_t m, const double* st) {
+  return solve_packed_c(buf, prev, out, n, m, st);
+}
+__attribute__((visibility("default"))) int hqp_admm_packed_c_f32(const float* buf,
+                                                                 const float* prev, float* out,
+                                                                 int64_t n, int64_t m,
+                                                                 const double* st) {
+  return solve_packed_c(buf, prev, out, n, m, st);
+}
+}
