@@ -94,3 +94,13 @@ def test_direct_float32_equals_the_native_custom_call():
         assert sa.x.dtype == np.float32
         for u, v in zip(sa, sb, strict=True):
             np.testing.assert_array_equal(u, v)
+
+
+def test_solve_packed_rejects_mismatched_buffers():
+    if not native.available():
+        pytest.skip("the native kernel does not build here")
+    k = N * N + N + M * N + 2 * M
+    with pytest.raises(ValueError, match="solve_packed"):
+        native.solve_packed(jnp.zeros(k - 1), jnp.zeros(N + 2 * M + 4), N, M)
+    with pytest.raises(ValueError, match="solve_packed"):
+        native.solve_packed(jnp.zeros(k), jnp.zeros(N + 2 * M + 4, jnp.float32), N, M)
