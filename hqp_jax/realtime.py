@@ -334,6 +334,8 @@ class RealtimeQP:
             self._zeros = np.zeros(k, dtype)
             self._addr = [b.ctypes.data for b in (self._in, self._settings, self._zeros,
                                                   *self._bufs)]
+            k0 = n + 2 * m
+            self._parts = [(b[:n], b[n:n + m], b[n + m:k0], b[k0:]) for b in self._bufs]
         else:
             def packed_xla(buf, prev):
                 qp = qpmod.QP(*(buf[o[i]:o[i + 1]].reshape(v.shape)
@@ -369,22 +371,22 @@ class RealtimeQP:
         if self.solver == "direct":
             a_in, a_set, a_zero = self._addr[:3]
             i = self._next
-            o = self._bufs[i]
             prev = self._addr[4 - i] if self.warm_start and self._prev is not self._zeros \
                 else a_zero
             self._c(a_in, prev, self._addr[3 + i], self.n, self.m, a_set)
             if self.warm_start:
-                self._prev, self._next = o, 1 - i
+                self._prev, self._next = self._bufs[i], 1 - i
+            x, z, y, tail = self._parts[i]  # views made once
         else:
             out = self._exe(self._in, self._prev)
             if self.warm_start:
                 self._prev = out
             o = np.asarray(out)
-        n, m = self.n, self.m
-        k = n + 2 * m
-        prim, dual, status, polished = o[k:].tolist()
-        return qpmod.QPSolution(o[:n], o[n:n + m], o[n + m:k], prim, dual, int(status),
-                                bool(polished))
+            n, m = self.n, self.m
+            k = n + 2 * m
+            x, z, y, tail = o[:n], o[n:n + m], o[n + m:k], o[k:]
+        prim, dual, status, polished = tail.tolist()
+        return qpmod.QPSolution(x, z, y, prim, dual, int(status), bool(polished))
 
 
 def status_ok(status: int) -> bool:
