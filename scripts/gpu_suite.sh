@@ -8,11 +8,17 @@
 #        grad (bench_grad + gain sweep vs gradient tuning, issue #7),
 #        tune (the gain sweep, then gradient tuning with its held-out evaluation, issue #7),
 #        qp (bench_qp batched on the GPU, issue #3),
-#        short (sweep + a shorter tuning run + ADMM throughput, for one call).
+#        short (sweep + a shorter tuning run + ADMM throughput, for one call),
+#        kernels (the fused kernels not yet measured on a GPU: qp_kernel's batched float32
+#          throughput on the cascade and corpus rHQP level 1, issue #3; bench_gpu with
+#          kkt="fused" and physics in the same run, then the default, issue #6),
+#        kernels_baseline (kernels' baselines: qp.solve's ADMM on the same QPs, and
+#          bench_gpu --solver admm, which takes qp_kernel on a GPU).
 # Every step runs under its own `timeout` so that one slow step still leaves the others' JSON.
 # The GPU machine has no MuJoCo: see ../shared/gpu/README.md (wheels carried in .whl/). bench_qp's
-# corpus is built with daqp, which it lacks too: `pip download --no-deps --only-binary=:all:
-# --python-version 3.12 --platform manylinux_2_28_x86_64 -d .whl daqp` before the qp / short phases.
+# references are daqp, else proxsuite, which it lacks too: `pip download --no-deps
+# --only-binary=:all: --python-version 3.12 --platform manylinux_2_28_x86_64 -d .whl daqp
+# proxsuite` before the qp / short / kernels phases.
 set -uo pipefail
 PHASE="$1"
 OUT="$2"
@@ -70,6 +76,25 @@ case "$PHASE" in
       step 110 bench_qp_admm python3 scripts/bench_qp.py --device gpu --dtype float32 \
         --skip-sweep --source corpus --kinds rhqp_level1,hqp_level1 --n-solves 100 --refs '' \
         --batches 1,4096,65536 --json "$OUT/bench_qp_gpu_admm.json"
+    fi
+    ;;
+  kernels | kernels_baseline)
+    # float32, 60 corpus QPs + 12 cascade states; one QP solver each, the same problems
+    # (arrays, not strings: --refs '' must reach Python as an empty argument).
+    qp_f32=(python3 scripts/bench_qp.py --device gpu --dtype float32 --skip-sweep --source both
+      --cascade-states 12 --formulations rhqp --kinds rhqp_level1 --n-problems 60 --refs ''
+      --n-solves 2000 --chunk 262144 --batch-kinds cascade_rhqp_level1,rhqp_level1)
+    rollouts=(python3 scripts/bench_gpu.py --steps 100 --repeats 2 --batches 16384)
+    if [ "$PHASE" = kernels ]; then
+      step 110 bench_qp_kernel "${qp_f32[@]}" --solver kernel --batches 4096,65536,262144 \
+        --json "$OUT/bench_qp_gpu_kernel.json"
+      step 150 bench_gpu_fused "${rollouts[@]}" --kkt fused --json "$OUT/bench_gpu_fused.json"
+      step 100 bench_gpu_default "${rollouts[@]}" --skip-physics --json "$OUT/bench_gpu_default.json"
+    else
+      step 110 bench_qp_admm "${qp_f32[@]}" --solver admm --batches 65536,262144 \
+        --json "$OUT/bench_qp_gpu_admm.json"
+      step 110 bench_gpu_admm "${rollouts[@]}" --skip-physics --solver admm \
+        --json "$OUT/bench_gpu_admm.json"
     fi
     ;;
   qp)
