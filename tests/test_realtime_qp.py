@@ -104,3 +104,29 @@ def test_solve_packed_rejects_mismatched_buffers():
         native.solve_packed(jnp.zeros(k - 1), jnp.zeros(N + 2 * M + 4), N, M)
     with pytest.raises(ValueError, match="solve_packed"):
         native.solve_packed(jnp.zeros(k), jnp.zeros(N + 2 * M + 4, jnp.float32), N, M)
+
+
+def test_direct_solves_of_many_shapes_interleaved_match_solo_solves():
+    """The kernel keeps a thread's workspaces for its last 8 shapes: ten shapes solved in turn
+    (each evicting another) give bit for bit the answers of each shape solved alone."""
+    if not native.available():
+        pytest.skip("the native kernel does not build here")
+    shapes = [(N + i, M + 2 * i) for i in range(10)]
+    probs = []
+    for i, (n, m) in enumerate(shapes):
+        p = small_problem(i)
+        P = np.eye(n)
+        P[:N, :N] = p["P"]
+        A = np.zeros((m, n))
+        A[:M, :N] = p["A"]
+        A[M:, N:N + (m - M) // 2] = np.eye(m - M)[:, : (m - M) // 2]  # boxes on the new vars
+        probs.append((P, np.r_[p["q"], np.ones(n - N)], A, np.r_[p["l"], -np.ones(m - M)],
+                      np.r_[p["u"], np.ones(m - M)]))
+    solo = []
+    for (n, m), pr in zip(shapes, probs, strict=True):
+        rt = realtime.RealtimeQP(n, m, solver="direct", warm_start=False)
+        solo.append(np.array(rt.solve(*pr).x))
+    rts = [realtime.RealtimeQP(n, m, solver="direct", warm_start=False) for n, m in shapes]
+    for _ in range(2):
+        for rt, pr, ref in zip(rts, probs, solo, strict=True):
+            np.testing.assert_array_equal(rt.solve(*pr).x, ref)

@@ -195,8 +195,9 @@ ffi::Error ActiveSetImpl(ffi::Buffer<DT> P, ffi::Buffer<DT> q, ffi::Buffer<DT> A
     return ffi::Error::InvalidArgument(std::string("hqp_active_set: ") + err);
   const int n = sz.n, m = sz.m;
   const int64_t batch = sz.batch;
-  thread_local std::unique_ptr<ActiveSet<T>> cache;
-  if (!cache || !cache->matches(n, m)) cache = std::make_unique<ActiveSet<T>>(n, m);
+  thread_local hqp_native::WorkspaceCache<ActiveSet<T>> workspaces;
+  ActiveSet<T>* cache = &workspaces.get([&](const ActiveSet<T>& w) { return w.matches(n, m); },
+                                        [&] { return std::make_unique<ActiveSet<T>>(n, m); });
   for (int64_t b = 0; b < batch; ++b)
     cache->solve(P.typed_data() + b * n * n, q.typed_data() + b * n, A.typed_data() + b * m * n,
                  l.typed_data() + b * m, u.typed_data() + b * m, lower.typed_data() + b * m,

@@ -607,6 +607,15 @@ class Solver {
   std::vector<T> RP_ = std::vector<T>(size_t(n_) * n4_), RA_ = std::vector<T>(size_t(m_) * n4_);
 };
 
+// The calling thread's workspace for (n, m, settings), shared by every entry below: kept for
+// the last 8 such keys, so that the steady state of a real-time loop allocates nothing.
+template <typename T>
+Solver<T>& workspace(int n, int m, const Settings& s) {
+  thread_local hqp_native::WorkspaceCache<Solver<T>> cache;
+  return cache.get([&](const Solver<T>& w) { return w.matches(n, m, s); },
+                   [&] { return std::make_unique<Solver<T>>(n, m, s); });
+}
+
 template <ffi::DataType DT>
 ffi::Error AdmmImpl(ffi::Buffer<DT> P, ffi::Buffer<DT> q, ffi::Buffer<DT> A, ffi::Buffer<DT> l,
                     ffi::Buffer<DT> u, ffi::Buffer<DT> x0, ffi::Buffer<DT> z0,
@@ -633,11 +642,7 @@ ffi::Error AdmmImpl(ffi::Buffer<DT> P, ffi::Buffer<DT> q, ffi::Buffer<DT> A, ffi
   const Settings s{iters,  ruiz_iters,   polish,  polish_iters, polish_rounds, rho,
                    rho_eq_scale, rho_min, sigma, alpha,        polish_rho,    polish_delta,
                    eps_abs, eps_rel, eps_prim_inf, eps_dual_inf};
-  // One workspace per thread, reused while (n, m, settings) stay the same (no allocation on
-  // the real-time path's steady state).
-  thread_local std::unique_ptr<Solver<T>> cache;
-  if (!cache || !cache->matches(n, m, s)) cache = std::make_unique<Solver<T>>(n, m, s);
-  Solver<T>& solver = *cache;
+  Solver<T>& solver = workspace<T>(n, m, s);
   for (int64_t b = 0; b < batch; ++b) {
     solver.solve(P.typed_data() + b * n * n, q.typed_data() + b * n, A.typed_data() + b * m * n,
                  l.typed_data() + b * m, u.typed_data() + b * m, x0.typed_data() + b * n,
@@ -650,19 +655,17 @@ ffi::Error AdmmImpl(ffi::Buffer<DT> P, ffi::Buffer<DT> q, ffi::Buffer<DT> A, ffi
 
 // RealtimeQP's entries: one packed problem buf = [P (n n), q (n), A (m n), l (m), u (m)] and
 // one packed warm start / answer [x (n), z (m), y (m), prim, dual, status, polished] (the
-// status and the polished flag as values of T). One problem per call (no batch dims), on a
-// workspace per thread and entry kept while (n, m, settings) stay the same.
+// status and the polished flag as values of T). One problem per call (no batch dims).
 template <typename T>
 void solve_packed(const T* buf, const T* prev, T* out, int n, int m, const Settings& s) {
-  thread_local std::unique_ptr<Solver<T>> cache;
-  if (!cache || !cache->matches(n, m, s)) cache = std::make_unique<Solver<T>>(n, m, s);
+  Solver<T>& solver = workspace<T>(n, m, s);
   const T* q = buf + n * n;
   const T* A = q + n;
   const T* l = A + m * n;
   const T* u = l + m;
   const int k = n + 2 * m;
   int32_t status = 0, polished = 0;
-  cache->solve(buf, q, A, l, u, prev, prev + n, prev + n + m, out, out + n, out + n + m,
+  solver.solve(buf, q, A, l, u, prev, prev + n, prev + n + m, out, out + n, out + n + m,
                out + k, out + k + 1, &status, &polished);
   out[k + 2] = T(status);
   out[k + 3] = T(polished);

@@ -4,10 +4,12 @@
 #define HQP_JAX_NATIVE_COMMON_H_
 
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
 #include <initializer_list>
+#include <memory>
 #include <utility>
 
 #include "xla/ffi/api/ffi.h"
@@ -110,6 +112,28 @@ inline bool batch_sizes(xla::ffi::Span<const int64_t> q_dims, int64_t q_count,
   *out = Sizes{static_cast<int>(n), static_cast<int>(m), batch};
   return true;
 }
+
+// A thread's kernel workspaces for the last kSlots problem shapes (allocation happens only for a
+// shape not among them): a real-time loop that alternates between QPs of several shapes on one
+// thread (levels of different sizes) allocates nothing in its steady state. get(match, make)
+// returns the first workspace w with match(w), else a new make() in the oldest slot.
+template <typename S, int kSlots = 8>
+class WorkspaceCache {
+ public:
+  template <typename Match, typename Make>
+  S& get(Match match, Make make) {
+    for (auto& w : slots_)
+      if (w && match(*w)) return *w;
+    std::unique_ptr<S>& slot = slots_[next_];
+    next_ = (next_ + 1) % kSlots;
+    slot = make();
+    return *slot;
+  }
+
+ private:
+  std::array<std::unique_ptr<S>, kSlots> slots_;
+  int next_ = 0;
+};
 
 }  // namespace hqp_native
 
