@@ -692,7 +692,7 @@ ffi::Error AdmmPackedImpl(ffi::Buffer<DT> buf, ffi::Buffer<DT> prev, ffi::Result
   return ffi::Error::Success();
 }
 
-// The plain C form (hqp_jax.native.DirectQP, through ctypes: no XLA dispatch). settings:
+// The plain C form (hqp_jax.native.packed_c, through ctypes: no XLA dispatch). settings:
 // the 16 numbers of Settings in its order, the five counts as doubles. Returns 0, or 1 for
 // sizes below 1 (the caller owns the buffers' lengths).
 template <typename T>
