@@ -330,11 +330,10 @@ class RealtimeQP:
             self._c = native_mod.packed_c(dtype)
             self._settings = native_mod.settings_array(settings)
             # out and the warm start alternate between two buffers (the answer of one solve
-            # warm starts the next); a third stays zero for cold starts.
+            # warm starts the next); a third stays zero for cold starts (kept alive here).
             self._bufs = [np.zeros(k, dtype), np.zeros(k, dtype)]
             self._zeros = np.zeros(k, dtype)
-            self._addr = [b.ctypes.data for b in (self._in, self._settings, self._zeros,
-                                                  *self._bufs)]
+            self._addr = [b.ctypes.data for b in (self._in, self._settings, *self._bufs)]
             k0 = n + 2 * m
             self._parts = [(b[:n], b[n:n + m], b[n + m:k0], b[k0:]) for b in self._bufs]
         else:
@@ -357,7 +356,8 @@ class RealtimeQP:
 
     def reset(self) -> None:
         """Forget the warm start (the next solve starts from zeros)."""
-        self._prev = self._zeros
+        # The warm start: its buffer's address (direct) or the JAX array itself.
+        self._prev = self._zeros.ctypes.data if self.solver == "direct" else self._zeros
         self._next = 0  # direct: the buffer the next answer goes to
 
     def solve(self, P, q, A, l, u):
@@ -370,13 +370,11 @@ class RealtimeQP:
         v[3][...] = l
         v[4][...] = u
         if self.solver == "direct":
-            a_in, a_set, a_zero = self._addr[:3]
+            a_in, a_set, *a_out = self._addr
             i = self._next
-            prev = self._addr[4 - i] if self.warm_start and self._prev is not self._zeros \
-                else a_zero
-            self._c(a_in, prev, self._addr[3 + i], self.n, self.m, a_set)
+            self._c(a_in, self._prev, a_out[i], self.n, self.m, a_set)
             if self.warm_start:
-                self._prev, self._next = self._bufs[i], 1 - i
+                self._prev, self._next = a_out[i], 1 - i
             x, z, y, tail = self._parts[i]  # views made once
         else:
             out = self._exe(self._in, self._prev)

@@ -46,6 +46,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import functools
 import importlib.metadata
 import json
 import math
@@ -377,21 +378,33 @@ def solve_any(qp, settings, warm=None):
     return qpmod.solve(qp, settings, warm)
 
 
-def _realtime_latency(pp: list[dict], settings, dtype, dev, n_calls: int, sols,
-                      warmup: int, direct: bool = False) -> dict | None:
+def _blocking(fn, *args):
+    import jax
+
+    return jax.block_until_ready(fn(*args))
+
+
+def _time_calls(calls: list, n_calls: int, warmup: int = 0) -> np.ndarray:
+    """Seconds of each of ``n_calls`` timed calls cycling through ``calls`` (zero-argument
+    callables), after ``warmup`` untimed ones."""
+    for i in range(warmup):
+        calls[i % len(calls)]()
+    t = np.empty(n_calls)
+    for i in range(n_calls):
+        f = calls[i % len(calls)]
+        t0 = time.perf_counter()
+        f()
+        t[i] = time.perf_counter() - t0
+    return t
+
+
+def _realtime_latency(pp: list[dict], admm, solver: str, dtype, n_calls: int, sols,
+                      warmup: int) -> dict:
     """The same solves through :class:`hqp_jax.realtime.RealtimeQP` (one packed array in and
-    out, cold starts as above; CPU, ADMM in XLA or the native kernel: jitted, or with
-    ``direct`` its C entry through ctypes), or None. Its answers are checked against the
-    jitted call's (x to 1e-12 relative, the same status)."""
-    from hqp_jax import qp as qpmod
+    out, cold starts as above; ``solver`` xla, native or direct). Its answers are checked
+    against the jitted call's (x to 1e-12 relative, the same status)."""
     from hqp_jax import realtime
 
-    if dev.platform != "cpu" or not isinstance(settings, Native | qpmod.ADMMSettings):
-        return None
-    if direct and not isinstance(settings, Native):
-        return None
-    solver = ("direct" if direct else "native") if isinstance(settings, Native) else "xla"
-    admm = settings.admm if isinstance(settings, Native) else settings
     n, m = pp[0]["q"].shape[0], pp[0]["l"].shape[0]
     rt = realtime.RealtimeQP(n, m, admm, solver=solver, dtype=dtype, warm_start=False)
     args = [tuple(np.asarray(p[k], dtype) for k in ("P", "q", "A", "l", "u")) for p in pp]
@@ -400,14 +413,7 @@ def _realtime_latency(pp: list[dict], settings, dtype, dev, n_calls: int, sols,
         x = np.asarray(s.x)
         if r.status != int(s.status) or np.max(np.abs(r.x - x)) > 1e-12 * (1 + np.max(np.abs(x))):
             raise AssertionError("RealtimeQP's answer differs from the jitted solve's")
-    for i in range(warmup):
-        rt.solve(*args[i % len(args)])
-    t = np.empty(n_calls)
-    for i in range(n_calls):
-        a = args[i % len(args)]
-        t0 = time.perf_counter()
-        rt.solve(*a)
-        t[i] = time.perf_counter() - t0
+    t = _time_calls([functools.partial(rt.solve, *a) for a in args], n_calls, warmup)
     return dict(stats_us(t), compile_s=rt.compile_s)
 
 
@@ -433,22 +439,23 @@ def latency(kinds: dict, settings, dtype, dev, n_solves: int, refs, warmup: int 
             )
         fn, t_compile = compiled[shape]
         sols = [jax.block_until_ready(fn(q)) for q in qps]  # accuracy + first-touch warm-up
-        for i in range(warmup):
-            jax.block_until_ready(fn(qps[i % len(qps)]))
-        t = np.empty(n_calls)
-        for i in range(n_calls):
-            q = qps[i % len(qps)]
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(q))
-            t[i] = time.perf_counter() - t0
+        t = _time_calls([functools.partial(_blocking, fn, q) for q in qps], n_calls, warmup)
         errs = [rel_error(p, np.asarray(s.x), p["_xref"]) for p, s in zip(probs, sols, strict=True)]
-        rt = _realtime_latency(pp, settings, dtype, dev, n_calls, sols, warmup)
-        direct = _realtime_latency(pp, settings, dtype, dev, n_calls, sols, warmup, direct=True)
+        # RealtimeQP on the CPU, for the ADMM: jitted (xla or native), and the native C entry.
+        rt_solvers = {}
+        if dev.platform == "cpu" and isinstance(settings, Native):
+            rt_solvers = {"realtime": "native", "direct": "direct"}
+        elif dev.platform == "cpu" and isinstance(settings, qpmod.ADMMSettings):
+            rt_solvers = {"realtime": "xla"}
+        admm = settings.admm if isinstance(settings, Native) else settings
+        rts = {col: _realtime_latency(pp, admm, solver, dtype, n_calls, sols, warmup)
+               for col, solver in rt_solvers.items()}
         status = np.array([int(s.status) for s in sols])
         row = dict(
             n_problems=len(probs), n=shape[0], m=shape[1],
             padded=any(p["A"].shape != (shape[1], shape[0]) for p in probs),
-            compile_s=t_compile, ours=stats_us(t), realtime=rt, direct=direct,
+            compile_s=t_compile, ours=stats_us(t), realtime=rts.get("realtime"),
+            direct=rts.get("direct"),
             solved_frac=float(np.mean(status == qpmod.SOLVED)),
             polished_frac=float(np.mean([bool(s.polished) for s in sols])),
             median_rel_err=float(np.median(errs)), max_rel_err=float(np.max(errs)),
@@ -461,14 +468,9 @@ def latency(kinds: dict, settings, dtype, dev, n_solves: int, refs, warmup: int 
         for name in refs:
             runs = [reference.prepare(p["P"], p["q"], p["A"], p["l"], p["u"], name)
                     for p in probs]
-            tr = np.empty(n_calls)
             with _quiet_stdout():
                 ok = [r()[2] for r in runs]  # warm-up (imports, first allocations) + status
-                for i in range(n_calls):
-                    r = runs[i % len(runs)]
-                    t0 = time.perf_counter()
-                    r()
-                    tr[i] = time.perf_counter() - t0
+                tr = _time_calls(runs, n_calls)
             st = stats_us(tr)
             st["solved_frac"] = float(np.mean(["solved" in s.lower() and "inacc" not in s.lower()
                                                for s in ok]))
