@@ -14,8 +14,14 @@ and :func:`gram_schmidt` (``nullspace.cc``, the null spaces between levels).
   ``(n + m)``-square iteration matrix (on the CPU the folded form cost the same per iteration
   and 6 µs more to set up), and that sums run in a fixed order of their own (the mat-vecs of
   the iteration, the polish and the residuals as sums of matrix columns held in vector
-  registers, the rest in four lanes); the two agree to round-off amplified by the iteration
-  (``tests/test_native.py`` compares them on the cascade's own level QPs and on the corpus).
+  registers, the rest in four lanes), and that the polish stops early where
+  :func:`hqp_jax.qp.solve` (fixed shapes under ``jit``) runs on to no effect: its refinement
+  steps stop once a step moved ``P~x``, the active rows' ``A~x`` and ``y`` by round-off only
+  (16 ε relative), and its rounds once an accepted round's active set comes back with its
+  refinement converged (a 15 × 30 rHQP level: ~2.5 µs of ~22, no change beyond round-off
+  to the answers of the cascade's levels). The two agree to round-off amplified by the
+  iteration (``tests/test_native.py`` compares them on the cascade's own level QPs and on the
+  corpus).
 * ``jit``, ``vmap`` (``vmap_method="broadcast_all"``: a batch is one call that loops over its
   problems) and ``grad``. Gradients are always the implicit mode of :mod:`hqp_jax.qp` (the
   ``custom_vjp`` through the KKT system of the identified active set), whatever

@@ -2,10 +2,11 @@
 // XLA FFI custom call, so that a level QP costs one kernel launch instead of ~730 small XLA:CPU
 // kernels. The arithmetic is the same algorithm, step for step (see hqp_jax/qp.py's module
 // docstring for the math): Ruiz equilibration, per-row rho, one Cholesky of
-// K = P~ + sigma I + A~' R A~, `iters` over-relaxed ADMM iterations, `polish_rounds` active-set
-// polish rounds (proximal method of multipliers), OSQP's unscaled residuals, infeasibility
-// certificates and the status code. Non-finite input gives status NON_FINITE and the sanitized
-// warm start as output (never NaN).
+// K = P~ + sigma I + A~' R A~, `iters` over-relaxed ADMM iterations, up to `polish_rounds`
+// active-set polish rounds of up to `polish_iters` refinement steps (proximal method of
+// multipliers; both stop at their fixed point, see polish_round), OSQP's unscaled residuals,
+// infeasibility certificates and the status code. Non-finite input gives status NON_FINITE and
+// the sanitized warm start as output (never NaN).
 //
 // Buffers (row-major, any leading batch dims, identical on every input: vmap_method
 // "broadcast_all"): P (..., n, n), q (..., n), A (..., m, n), l, u (..., m), x0 (..., n),
@@ -347,8 +348,12 @@ class Solver {
       std::copy(z_.begin(), z_.end(), sz_.begin());
       std::copy(y_.begin(), y_.end(), sy_.begin());
       kp_valid_ = false;
+      bool acc = false;  // the last round's point was accepted
       for (int64_t round = 0; round < s_.polish_rounds; ++round) {
-        polish_round();  // sx_, sz_, sy_ (scaled candidate) -> ox_, oz_, oy_ (scaled), masks
+        // sx_, sz_, sy_ (scaled candidate) -> ox_, oz_, oy_ (scaled), masks. A round whose
+        // active set is the accepted last round's, whose refinement converged, would only
+        // repeat that fixed point (round-off): the rounds stop there.
+        if (!polish_round(acc)) break;
         // the polished point, unscaled
         for (int j = 0; j < n; ++j) cx_[j] = D_[j] * ox_[j];
         for (int i = 0; i < m; ++i) cz_[i] = oz_[i] / E_[i], cy_[i] = E_[i] * oy_[i] / c_;
@@ -362,8 +367,8 @@ class Solver {
           finite &= std::isfinite(cy_[i]);
         }
         for (int j = 0; j < n; ++j) finite &= std::isfinite(cx_[j]);
-        const bool acc = finite && sign_ok && rp.prim <= std::max(r.prim, tol_p) &&
-                         rp.dual <= std::max(r.dual, tol_d);
+        acc = finite && sign_ok && rp.prim <= std::max(r.prim, tol_p) &&
+              rp.dual <= std::max(r.dual, tol_d);
         if (acc) {
           std::copy(cx_.begin(), cx_.end(), bx_.begin());
           std::copy(cz_.begin(), cz_.end(), bz_.begin());
@@ -473,6 +478,7 @@ class Solver {
     // The iteration's three products as column sums (colsum): rows padded to n4 / m4. A~' v
     // sums the rows of A~, K^-1 r those of K^-1 (symmetric), A~ x^ those of A~'.
     pad_rows(As_.data(), m, n, n4_, AsP_.data());
+    pad_rows(Ps_.data(), n, n, n4_, PsP_.data());  // P~ (symmetric) as a colsum operand
     pad_rows(Kinv_.data(), n, n, n4_, KinvP_.data());
     transpose_padded(As_.data(), m, n, m4_, AstP_.data());
   }
@@ -502,7 +508,9 @@ class Solver {
     for (int j = 0; j < n; ++j) x_[j] = a * t[j] + b * x_[j];
   }
 
-  void polish_round() {  // qp._polish on the scaled candidate (sx_, sz_, sy_)
+  // qp._polish on the scaled candidate (sx_, sz_, sy_); false (nothing done) when the active
+  // set is the last round's and stop_if_same.
+  bool polish_round(bool stop_if_same) {
     const int n = n_, m = m_;
     const bool f64 = sizeof(T) >= 8;
     const T prho = T(s_.polish_rho > 0 ? s_.polish_rho : (f64 ? 1e6 : 1e3));
@@ -516,6 +524,7 @@ class Solver {
       same &= (lower_[i] != 0) == lo && (upper_[i] != 0) == up;
       lower_[i] = lo, upper_[i] = up;
     }
+    if (same && stop_if_same && ref_converged_) return false;
     // The same active set as the previous round: the same matrix, factor and right-hand side
     // (bit for bit), so they are reused and only the refinement below runs again.
     if (!same) {
@@ -537,16 +546,46 @@ class Solver {
     for (int j = 0; j < n; ++j) ox_[j] = sx_[j];
     for (int i = 0; i < m; ++i) oy_[i] = act_[i] * sy_[i];
     T* t = v_.data();
-    for (int64_t k = 0; k < s_.polish_iters; ++k) {
+    // The refinement stops at its fixed point: a step that moved the active rows' A~ x, y and
+    // P~ x by round-off only (16 eps relative; y's round-off is also prho times that of the
+    // active rows' A~ x). x itself is not tested: along the null space of P~ and of the active
+    // rows (a singular P, a non-unique minimizer) each step moves it by round-off / delta,
+    // which changes neither the objective nor any active row. The step is affine and
+    // nonexpansive, so the steps left would change nothing but round-off either. The P~ x test
+    // (two products) runs only once the others pass.
+    const T tol = T(16) * std::numeric_limits<T>::epsilon();
+    T* xo = rx_.data();   // (n) the last iterate, then the step
+    T* pd = rp_.data();   // (n4) P~ times the step
+    T* pn = rpn_.data();  // (n4) P~ x
+    T* zo = w_.data();    // (m) the last iterate's A~ x
+    T bm = 0, qm = 0;
+    for (int i = 0; i < m; ++i) bm = vmax(bm, std::abs(b_[i]));
+    for (int j = 0; j < n; ++j) qm = vmax(qm, std::abs(qs_[j]));
+    ref_converged_ = false;
+    for (int64_t k = 0; k < s_.polish_iters && !ref_converged_; ++k) {
       colsum(AsP_.data(), n4_, oy_.data(), m, t);  // Aw' y (y = 0 off the active set)
       for (int j = 0; j < n; ++j) t[j] = delta * ox_[j] + rhs0_[j] - t[j];
       cho_solve(Kp_.data(), kpinvd_.data(), t, n);
+      std::copy(ox_.begin(), ox_.end(), xo);
       std::copy(t, t + n, ox_.begin());
       colsum(AstP_.data(), m4_, ox_.data(), n, oz_.data());
-      for (int i = 0; i < m; ++i) oy_[i] = act_[i] * (oy_[i] + prho * (oz_[i] - b_[i]));
+      T dz = 0, zm = bm, dy = 0, ym = 0;
+      for (int i = 0; i < m; ++i) {
+        const T yn = act_[i] * (oy_[i] + prho * (oz_[i] - b_[i]));
+        dy = vmax(dy, std::abs(yn - oy_[i])), ym = vmax(ym, std::abs(yn));
+        dz = vmax(dz, act_[i] * std::abs(oz_[i] - zo[i]));
+        zm = vmax(zm, act_[i] * std::abs(oz_[i]));
+        oy_[i] = yn, zo[i] = oz_[i];
+      }
+      if (k == 0 || dz > tol * zm || dy > tol * vmax(ym, prho * zm)) continue;
+      for (int j = 0; j < n; ++j) xo[j] = ox_[j] - xo[j];
+      colsum(PsP_.data(), n4_, xo, n, pd);
+      colsum(PsP_.data(), n4_, ox_.data(), n, pn);
+      ref_converged_ = inf_norm(pd, n) <= tol * vmax(qm, inf_norm(pn, n));
     }
     colsum(AstP_.data(), m4_, ox_.data(), n, oz_.data());
     for (int i = 0; i < m; ++i) oz_[i] = clip(oz_[i], ls_[i], us_[i]);
+    return true;
   }
 
   void certificates(bool* pinf, bool* dinf) {  // qp._certificates on the last ADMM difference
@@ -588,6 +627,7 @@ class Solver {
   Settings s_;
   T c_ = 1;
   bool kp_valid_ = false;  // Kp_ / rhs0_ hold the factor of the last polish round's active set
+  bool ref_converged_ = false;  // the last polish round's refinement reached its fixed point
   std::vector<T> P_, q_, A_, l_, u_, Ps_, qs_, As_, ls_, us_, D_, E_, rho_, K_;
   std::vector<char> eq_, lower_, upper_;  // not vector<bool>: bit access is slow
   std::vector<T> x_, z_, y_, xp_, yp_, v_, w_, ax_, px_, aty_, bx_, bz_, by_;
@@ -601,6 +641,9 @@ class Solver {
   std::vector<T> AsP_ = std::vector<T>(size_t(m_) * n4_), KinvP_ = std::vector<T>(size_t(n_) * n4_);
   std::vector<T> AstP_ = std::vector<T>(size_t(n_) * m4_);
   std::vector<T> t4_ = std::vector<T>(n4_), r4_ = std::vector<T>(n4_), z4_ = std::vector<T>(m4_);
+  // The polish refinement's P~ (padded) and its P~ x of two iterates.
+  std::vector<T> PsP_ = std::vector<T>(size_t(n_) * n4_);
+  std::vector<T> rx_ = std::vector<T>(n_), rp_ = std::vector<T>(n4_), rpn_ = std::vector<T>(n4_);
   // The unscaled problem as colsum operands (the residuals).
   std::vector<T> PP_ = std::vector<T>(size_t(n_) * n4_), AP_ = std::vector<T>(size_t(m_) * n4_);
   std::vector<T> AtP_ = std::vector<T>(size_t(n_) * m4_);
