@@ -279,11 +279,11 @@ class RealtimeQP:
         n, m: variables and constraint rows (Python ints >= 1).
         settings: static :class:`~hqp_jax.qp.ADMMSettings`.
         solver: which solve runs; all three give the answers of :func:`hqp_jax.qp.solve`'s
-            algorithm, the first two bit for bit the same:
+            algorithm (to round-off), the first two bit for bit the same:
 
             * ``"direct"``: the C++ kernel's plain C entry (:func:`hqp_jax.native.packed_c`)
               through ctypes, on numpy buffers: no XLA dispatch (~10 µs less per solve on
-              the dev CPU: 22 vs 32 µs for a 15 x 30 level QP).
+              the dev CPU: 18–20 vs 27–31 µs for a 15 x 30 level QP).
             * ``"native"``: the same kernel as an XLA custom call, AOT-compiled with
               :func:`jax.jit` (:func:`hqp_jax.native.solve_packed`): the output stays a JAX
               array on the device between solves.
