@@ -508,8 +508,8 @@ class Solver {
     for (int j = 0; j < n; ++j) x_[j] = a * t[j] + b * x_[j];
   }
 
-  // qp._polish on the scaled candidate (sx_, sz_, sy_); false (nothing done) when the active
-  // set is the last round's and stop_if_same.
+  // qp._polish on the scaled candidate (sx_, sz_, sy_); false (nothing done) when
+  // stop_if_same, the active set is the last round's and that round's refinement converged.
   bool polish_round(bool stop_if_same) {
     const int n = n_, m = m_;
     const bool f64 = sizeof(T) >= 8;
@@ -577,7 +577,7 @@ class Solver {
         zm = vmax(zm, act_[i] * std::abs(oz_[i]));
         oy_[i] = yn, zo[i] = oz_[i];
       }
-      if (k == 0 || dz > tol * zm || dy > tol * vmax(ym, prho * zm)) continue;
+      if (k == 0 || !(dz <= tol * zm && dy <= tol * vmax(ym, prho * zm))) continue;  // NaN: go on
       for (int j = 0; j < n; ++j) xo[j] = ox_[j] - xo[j];
       colsum(PsP_.data(), n4_, xo, n, pd);
       colsum(PsP_.data(), n4_, ox_.data(), n, pn);
@@ -641,7 +641,7 @@ class Solver {
   std::vector<T> AsP_ = std::vector<T>(size_t(m_) * n4_), KinvP_ = std::vector<T>(size_t(n_) * n4_);
   std::vector<T> AstP_ = std::vector<T>(size_t(n_) * m4_);
   std::vector<T> t4_ = std::vector<T>(n4_), r4_ = std::vector<T>(n4_), z4_ = std::vector<T>(m4_);
-  // The polish refinement's P~ (padded) and its P~ x of two iterates.
+  // The polish refinement's P~ (padded, setup), last iterate (then step), P~ step and P~ x.
   std::vector<T> PsP_ = std::vector<T>(size_t(n_) * n4_);
   std::vector<T> rx_ = std::vector<T>(n_), rp_ = std::vector<T>(n4_), rpn_ = std::vector<T>(n4_);
   // The unscaled problem as colsum operands (the residuals).
