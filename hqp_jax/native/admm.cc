@@ -546,13 +546,14 @@ class Solver {
     for (int j = 0; j < n; ++j) ox_[j] = sx_[j];
     for (int i = 0; i < m; ++i) oy_[i] = act_[i] * sy_[i];
     T* t = v_.data();
-    // The refinement stops at its fixed point: a step that moved the active rows' A~ x, y and
-    // P~ x by round-off only (16 eps relative; y's round-off is also prho times that of the
-    // active rows' A~ x). x itself is not tested: along the null space of P~ and of the active
-    // rows (a singular P, a non-unique minimizer) each step moves it by round-off / delta,
-    // which changes neither the objective nor any active row. The step is affine and
-    // nonexpansive, so the steps left would change nothing but round-off either. The P~ x test
-    // (two products) runs only once the others pass.
+    // The refinement stops at its fixed point. A step k -> k+1 satisfies
+    //   P~ x_k+1 + q~ + Aw' y_k = -delta (x_k+1 - x_k),   y_k+1 - y_k = prho Aw (x_k+1) - prho b,
+    // so it stops once a step left the stationarity residual delta |dx|, the active rows'
+    // A~ dx, dy and P~ dx at round-off (16 eps relative to |q~|, |P~ x|, |Aw' y|; |A~ x| on the
+    // active rows and |b|; |y| or prho times that): the step is then the KKT point of the
+    // active set to round-off, and the steps left would move x by about round-off / delta
+    // (along directions that neither P~ nor an active row sees). The P~ products run only once
+    // the cheaper tests pass.
     const T tol = T(16) * std::numeric_limits<T>::epsilon();
     T* xo = rx_.data();   // (n) the last iterate, then the step
     T* pd = rp_.data();   // (n4) P~ times the step
@@ -564,6 +565,7 @@ class Solver {
     ref_converged_ = false;
     for (int64_t k = 0; k < s_.polish_iters && !ref_converged_; ++k) {
       colsum(AsP_.data(), n4_, oy_.data(), m, t);  // Aw' y (y = 0 off the active set)
+      const T awy = inf_norm(t, n);
       for (int j = 0; j < n; ++j) t[j] = delta * ox_[j] + rhs0_[j] - t[j];
       cho_solve(Kp_.data(), kpinvd_.data(), t, n);
       std::copy(ox_.begin(), ox_.end(), xo);
@@ -577,11 +579,14 @@ class Solver {
         zm = vmax(zm, act_[i] * std::abs(oz_[i]));
         oy_[i] = yn, zo[i] = oz_[i];
       }
-      if (k == 0 || !(dz <= tol * zm && dy <= tol * vmax(ym, prho * zm))) continue;  // NaN: go on
+      if (k == 0 || !(dz <= tol * zm && dy <= tol * vmax(ym, prho * zm))) continue;
       for (int j = 0; j < n; ++j) xo[j] = ox_[j] - xo[j];
       colsum(PsP_.data(), n4_, xo, n, pd);
       colsum(PsP_.data(), n4_, ox_.data(), n, pn);
-      ref_converged_ = inf_norm(pd, n) <= tol * vmax(qm, inf_norm(pn, n));
+      const T scale = tol * vmax(vmax(qm, awy), inf_norm(pn, n));
+      // (vmax drops NaN: a NaN step may stop here; its point fails the caller's acceptance
+      // test, so no round stops on it.)
+      ref_converged_ = inf_norm(pd, n) <= scale && delta * inf_norm(xo, n) <= scale;
     }
     colsum(AstP_.data(), m4_, ox_.data(), n, oz_.data());
     for (int i = 0; i < m; ++i) oz_[i] = clip(oz_[i], ls_[i], us_[i]);
