@@ -16,10 +16,11 @@ and :func:`gram_schmidt` (``nullspace.cc``, the null spaces between levels).
   the iteration, the polish and the residuals as sums of matrix columns held in vector
   registers, the rest in four lanes), and that the polish stops early where
   :func:`hqp_jax.qp.solve` (fixed shapes under ``jit``) runs on to no effect: its refinement
-  steps stop once a step moved ``P~x``, the active rows' ``A~x`` and ``y`` by round-off only
-  (16 ε relative), and its rounds once an accepted round's active set comes back with its
-  refinement converged (a 15 × 30 rHQP level: ~2.5 µs of ~22, no change beyond round-off
-  to the answers of the cascade's levels). The two agree to round-off amplified by the
+  steps stop once a step left the stationarity residual ``δ|Δx|``, the active rows' ``A~Δx``,
+  ``Δy`` and ``P~Δx`` at round-off (16 ε relative; the step is then the active set's KKT point
+  to round-off), and its rounds once an accepted round's active set comes back with its
+  refinement converged (a 15 × 30 rHQP level: ~2.5 µs of ~22; ``scripts/bench_qp.py``'s
+  accuracy figures identical on all its kinds). The two agree to round-off amplified by the
   iteration (``tests/test_native.py`` compares them on the cascade's own level QPs and on the
   corpus).
 * ``jit``, ``vmap`` (``vmap_method="broadcast_all"``: a batch is one call that loops over its
