@@ -283,7 +283,7 @@ class RealtimeQP:
 
             * ``"direct"``: the C++ kernel's plain C entry (:func:`hqp_jax.native.packed_c`)
               through ctypes, on numpy buffers: no XLA dispatch (~10 µs less per solve on
-              the dev CPU: 18–20 vs 27–31 µs for a 15 x 30 level QP).
+              the dev CPU: 18–20 vs 28–30 µs for a 15 x 30 level QP).
             * ``"native"``: the same kernel as an XLA custom call, AOT-compiled with
               :func:`jax.jit` (:func:`hqp_jax.native.solve_packed`): the output stays a JAX
               array on the device between solves.
