@@ -458,6 +458,7 @@ class Solver {
     for (int i = 0; i < n; ++i)
       for (int j = 0; j < n; ++j) Ps_[i * n + j] = c_ * (D_[i] * P_[i * n + j] * D_[j]);
     for (int j = 0; j < n; ++j) qs_[j] = c_ * D_[j] * q_[j];
+    qs_max_ = inf_norm(qs_.data(), n);  // the polish refinement's scale of |q~|
     for (int i = 0; i < m; ++i)
       for (int j = 0; j < n; ++j) As_[i * n + j] = E_[i] * A_[i * n + j] * D_[j];
     const T inf = std::numeric_limits<T>::infinity();
@@ -508,9 +509,10 @@ class Solver {
     for (int j = 0; j < n; ++j) x_[j] = a * t[j] + b * x_[j];
   }
 
-  // qp._polish on the scaled candidate (sx_, sz_, sy_); false (nothing done) when
-  // stop_if_same, the active set is the last round's and that round's refinement converged.
-  bool polish_round(bool stop_if_same) {
+  // qp._polish on the scaled candidate (sx_, sz_, sy_); false (nothing done) when the active
+  // set is the last round's, whose point was accepted (last_accepted) and whose refinement
+  // converged.
+  bool polish_round(bool last_accepted) {
     const int n = n_, m = m_;
     const bool f64 = sizeof(T) >= 8;
     const T prho = T(s_.polish_rho > 0 ? s_.polish_rho : (f64 ? 1e6 : 1e3));
@@ -524,7 +526,7 @@ class Solver {
       same &= (lower_[i] != 0) == lo && (upper_[i] != 0) == up;
       lower_[i] = lo, upper_[i] = up;
     }
-    if (same && stop_if_same && ref_converged_) return false;
+    if (same && last_accepted && ref_converged_) return false;
     // The same active set as the previous round: the same matrix, factor and right-hand side
     // (bit for bit), so they are reused and only the refinement below runs again.
     if (!same) {
@@ -535,6 +537,7 @@ class Solver {
                 (up && std::isfinite(us_[i]) ? us_[i] : T(0));
         wt_[i] = prho * act_[i];
       }
+      b_max_ = inf_norm(b_.data(), m);
       std::copy(Ps_.begin(), Ps_.end(), Kp_.begin());
       for (int i = 0; i < n; ++i) Kp_[i * n + i] += delta;
       add_gram(As_.data(), wt_.data(), Kp_.data(), m, n);  // P~ + delta I + prho Aw' Aw
@@ -559,9 +562,6 @@ class Solver {
     T* pd = rp_.data();   // (n4) P~ times the step
     T* pn = rpn_.data();  // (n4) P~ x
     T* zo = w_.data();    // (m) the last iterate's A~ x
-    T bm = 0, qm = 0;
-    for (int i = 0; i < m; ++i) bm = vmax(bm, std::abs(b_[i]));
-    for (int j = 0; j < n; ++j) qm = vmax(qm, std::abs(qs_[j]));
     ref_converged_ = false;
     for (int64_t k = 0; k < s_.polish_iters && !ref_converged_; ++k) {
       colsum(AsP_.data(), n4_, oy_.data(), m, t);  // Aw' y (y = 0 off the active set)
@@ -571,7 +571,7 @@ class Solver {
       std::copy(ox_.begin(), ox_.end(), xo);
       std::copy(t, t + n, ox_.begin());
       colsum(AstP_.data(), m4_, ox_.data(), n, oz_.data());
-      T dz = 0, zm = bm, dy = 0, ym = 0;
+      T dz = 0, zm = b_max_, dy = 0, ym = 0;
       for (int i = 0; i < m; ++i) {
         const T yn = act_[i] * (oy_[i] + prho * (oz_[i] - b_[i]));
         dy = vmax(dy, std::abs(yn - oy_[i])), ym = vmax(ym, std::abs(yn));
@@ -583,12 +583,13 @@ class Solver {
       for (int j = 0; j < n; ++j) xo[j] = ox_[j] - xo[j];
       colsum(PsP_.data(), n4_, xo, n, pd);
       colsum(PsP_.data(), n4_, ox_.data(), n, pn);
-      const T scale = tol * vmax(vmax(qm, awy), inf_norm(pn, n));
+      const T scale = tol * vmax(vmax(qs_max_, awy), inf_norm(pn, n));
       // (vmax drops NaN: a NaN step may stop here; its point fails the caller's acceptance
       // test, so no round stops on it.)
       ref_converged_ = inf_norm(pd, n) <= scale && delta * inf_norm(xo, n) <= scale;
     }
-    colsum(AstP_.data(), m4_, ox_.data(), n, oz_.data());
+    // A~ x of the refined x: each step above ends with it (bit for bit the same product).
+    if (s_.polish_iters < 1) colsum(AstP_.data(), m4_, ox_.data(), n, oz_.data());
     for (int i = 0; i < m; ++i) oz_[i] = clip(oz_[i], ls_[i], us_[i]);
     return true;
   }
@@ -633,6 +634,7 @@ class Solver {
   T c_ = 1;
   bool kp_valid_ = false;  // Kp_ / rhs0_ hold the factor of the last polish round's active set
   bool ref_converged_ = false;  // the last polish round's refinement reached its fixed point
+  T qs_max_ = 0, b_max_ = 0;  // |q~| (setup) and |b| of the polish's active set
   std::vector<T> P_, q_, A_, l_, u_, Ps_, qs_, As_, ls_, us_, D_, E_, rho_, K_;
   std::vector<char> eq_, lower_, upper_;  // not vector<bool>: bit access is slow
   std::vector<T> x_, z_, y_, xp_, yp_, v_, w_, ax_, px_, aty_, bx_, bz_, by_;
