@@ -120,7 +120,7 @@ def _step(P, q, A, l, u, lower, upper, x_ref, *, n: int, m: int, cap: int, refin
     finite = _all(_fin(x)) & _all(_fin(y))
     ok = finite & _all(feas | (iM >= m)) & _all(signs) & (dual <= tol * dscale) & fits
     return (jnp.where(finite, x, 0.0), jnp.where(finite, y, 0.0),
-            jnp.where(ok, 1.0, 0.0).astype(dtype))
+            ok.astype(dtype))  # not where(ok, 1.0, 0.0): tests/triton_verify.py
 
 
 def solve(qp: qpmod.QP, lower: jax.Array, upper: jax.Array, refine: int | None = None,

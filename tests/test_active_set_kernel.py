@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from triton_verify import verified
 
 from hqp_jax import active_set_kernel, qp, qp_corpus
 
@@ -89,14 +90,16 @@ def test_interpret_kernel_equals_its_body_and_float32():
 def test_lowers_to_one_triton_kernel_for_cuda():
     """The batched step lowers for a CUDA GPU (cross-platform lowering on this CPU) to exactly
     one Triton kernel call, at the cascade's rhqp level size (15 variables, 45 rows,
-    capacity 15)."""
+    capacity 15), and MLIR's verifier accepts the Triton module (tests/triton_verify.py)."""
     B, n, m = 4, 15, 45
     z = lambda *s: jnp.zeros(s, jnp.float32)  # noqa: E731
     Q = qp.QP(z(B, n, n), z(B, n), z(B, m, n), z(B, m), z(B, m))
     mask = jnp.zeros((B, m), bool)
     fn = jax.jit(jax.vmap(lambda Q, lo, up, xr: active_set_kernel.solve(
         Q, lo, up, x_ref=xr, capacity=n, impl="pallas")))
-    text = fn.trace(Q, mask, mask, z(B, n)).lower(lowering_platforms=("cuda",)).as_text()
+    with verified() as errors, jax.enable_x64(False):  # as on a GPU (x64 hid the bad select)
+        text = fn.trace(Q, mask, mask, z(B, n)).lower(lowering_platforms=("cuda",)).as_text()
+    assert errors.lowered == 1 and errors == []
     assert text.count("__gpu$xla.gpu.triton") == 1
     with pytest.raises(ValueError, match="impl must be one of"):
         active_set_kernel.solve(Q, mask, mask, impl="cuda")

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from triton_verify import verified
 
 from hqp_jax import kkt
 
@@ -80,6 +81,8 @@ def test_sweep_kernel_lowers_to_triton():
     K = jnp.zeros((4, 30, 30), jnp.float32)
     v = jnp.zeros((4, 30), jnp.float32)
     fn = jax.jit(jax.vmap(lambda K, d, r, p: kkt.sweep_pallas(K, d, r, p, 2)))
-    exp = export.export(fn, platforms=["cuda"], disabled_checks=[
-        export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")])(K, v, v, v)
+    with verified() as errors, jax.enable_x64(False):  # float32 as on a GPU
+        exp = export.export(fn, platforms=["cuda"], disabled_checks=[
+            export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")])(K, v, v, v)
+    assert errors.lowered == 1 and errors == []
     assert exp.mlir_module().count("xla.gpu.triton") == 1

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from triton_verify import verified
 
 from hqp_jax import cascade, nullspace
 
@@ -217,8 +218,10 @@ def test_pallas_kernel_lowers_to_triton(rows, n):
 
     R = jnp.zeros((4, rows, n), jnp.float32)
     fn = jax.jit(jax.vmap(lambda R: nullspace.gram_schmidt_pallas(R, 1e-5)))
-    exp = export.export(fn, platforms=["cuda"], disabled_checks=[
-        export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")])(R)
+    with verified() as errors, jax.enable_x64(False):  # float32 as on a GPU
+        exp = export.export(fn, platforms=["cuda"], disabled_checks=[
+            export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")])(R)
+    assert errors.lowered == 1 and errors == []
     assert exp.mlir_module().count("xla.gpu.triton") == 1
 
 

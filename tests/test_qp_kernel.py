@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from qp_problems import assert_same_solve, padded_corpus_batch, small_problem
+from triton_verify import verified
 
 from hqp_jax import qp, qp_corpus, qp_kernel, reference
 
@@ -129,11 +130,14 @@ def test_non_finite_input_gradients_and_errors():
 def test_lowers_to_one_triton_kernel_for_cuda(dtype):
     """The batched solve lowers for a CUDA GPU (cross-platform lowering on this CPU: Pallas's
     Triton lowering runs, the Triton compile itself needs a GPU) to exactly one Triton kernel
-    call: no per-iteration XLA ops remain outside it."""
+    call: no per-iteration XLA ops remain outside it, and MLIR's verifier accepts the Triton
+    module (tests/triton_verify.py: an ill-typed select lowered here and failed on an H100)."""
     B, n, m = 4, 15, 30
     z = lambda *s: jnp.zeros(s, dtype)  # noqa: E731
     Q = qp.QP(z(B, n, n), z(B, n), z(B, m, n), z(B, m), z(B, m))
     fn = jax.jit(jax.vmap(lambda Q: qp_kernel.solve(Q, impl="pallas")))
-    text = fn.trace(Q).lower(lowering_platforms=("cuda",)).as_text()
+    with verified() as errors, jax.enable_x64(dtype == jnp.float64):  # float32: as on a GPU
+        text = fn.trace(Q).lower(lowering_platforms=("cuda",)).as_text()
+    assert errors.lowered == 1 and errors == []
     assert text.count("__gpu$xla.gpu.triton") == 1
     assert "while" not in text  # the iterations are inside the kernel

@@ -1,0 +1,37 @@
+"""The GPU rollout's Triton kernels, checked on this CPU-only machine: the batched rollout
+(``sim.rollout_fn``, 8 envs, 3 steps) is lowered for CUDA with the backend reported as a GPU
+(so that every ``impl="auto"`` picks its Pallas kernel) and float32 (x64 off, as on a GPU), and
+MLIR's verifier must accept each Triton module (tests/triton_verify.py). Cross-platform lowering
+alone accepted an ill-typed select that the H100 then refused (2026-12-15)."""
+import jax
+import pytest
+from triton_verify import verified
+
+from hqp_jax import controller, dynamics, qp, sim
+from hqp_jax import robot as robot_mod
+
+CONFIGS = {
+    "default": {},  # kkt="sweep" on a GPU, Gram–Schmidt null spaces
+    "fused": {"kkt": "fused"},  # the active-set step as one kernel
+    "admm": {"qp": qp.ADMMSettings(grad="implicit")},  # ADMM levels through qp_kernel
+}
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_gpu_rollout_triton_modules_verify(name, monkeypatch):
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    with jax.enable_x64(False):
+        robot = robot_mod.load()
+        mx = dynamics.put_model(robot)
+        ctrl = controller.paper_controller(robot, "rhqp", batch_axis=sim.BATCH_AXIS,
+                                           **CONFIGS[name])
+        ref = sim.home_tracking(ctrl, mx)
+        devices = tuple(jax.devices())[:1]
+        fn = sim.rollout_fn(ctrl, 3, (), None, devices)
+        args = sim.shard_args(devices, mx, sim.random_inputs(robot, 8, seed=0), ref)
+        with verified() as errors:
+            text = fn.trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+    assert errors.lowered >= 3, errors.lowered  # the kernels were lowered, not plain JAX
+    assert errors == []
+    assert text.count("__gpu$xla.gpu.triton") >= 3
