@@ -9,6 +9,9 @@ form ``min ½xᵀPx + qᵀx  s.t.  l ≤ Ax ≤ u``, settings, Ruiz equilibratio
 polish, OSQP residuals, infeasibility certificates and status codes (the math is in
 :mod:`hqp_jax.qp`'s module docstring) — as **one** kernel: under ``vmap`` one program per QP,
 its matrices loaded once into registers, every iteration on-chip, one write of the answer.
+Measured (one H200, float32, 2026-12-15): 8.95 × 10⁶ cascade-level QPs/s (15 × 30) at batch
+262 144, 4.1× ``qp.solve`` on the same machine; one warp per QP is the fastest (2 warps 5.1,
+4 warps 2.7 × 10⁶).
 
 Differences from :func:`hqp_jax.qp.solve` (round-off only):
 

@@ -9,7 +9,7 @@
 #        tune (the gain sweep, then gradient tuning with its held-out evaluation, issue #7),
 #        qp (bench_qp batched on the GPU, issue #3),
 #        short (sweep + a shorter tuning run + ADMM throughput, for one call),
-#        kernels (the fused kernels not yet measured on a GPU: qp_kernel's batched float32
+#        kernels (the fused kernels, first measured 2026-12-15 on an H200: qp_kernel's batched float32
 #          throughput on the cascade and corpus rHQP level 1, issue #3; bench_gpu with
 #          kkt="fused" and physics in the same run, then the default, issue #6),
 #        kernels_baseline (kernels' baselines: qp.solve's ADMM on the same QPs, and
