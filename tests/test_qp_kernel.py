@@ -2,8 +2,9 @@
 
 Oracles: hqp_jax.qp.solve (the same algorithm as separate XLA ops), DAQP (exact). On the CPU
 the kernel runs in Pallas's interpret mode (``impl="interpret"``) and its body as plain JAX ops
-(``impl="xla"``, the default off a GPU); the Triton lowering itself is exercised by
-``scripts/bench_qp.py --device gpu --solver kernel`` on a GPU (CI has none). Tolerances are
+(``impl="xla"``, the default off a GPU); its Triton module is lowered and verified here
+(tests/triton_verify.py) and compiled and run by ``scripts/bench_qp.py --device gpu --solver
+kernel`` on a GPU (CI has none). Tolerances are
 stated at each assertion.
 """
 

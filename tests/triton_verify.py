@@ -16,10 +16,12 @@ import pytest
 
 @contextlib.contextmanager
 def verified():
-    """Within the block, each Triton module lowered is verified; yields the list of modules'
-    verifier messages (empty: all verified). Use as ``with verified() as errors: ...lower...``
-    and assert ``errors == []`` and that some module was lowered (``errors.count`` is no
-    help: see the ``lowered`` attribute of the yielded list)."""
+    """Within the block, every Triton module that Pallas lowers is run through MLIR's verifier.
+
+    Yields a list of the verifier's messages, one per rejected module (empty: all accepted),
+    whose ``lowered`` attribute counts the modules lowered. Use as ``with verified() as errors:
+    <lower>`` and assert both ``errors == []`` and ``errors.lowered`` (a block that lowered no
+    Triton module would otherwise pass vacuously)."""
     try:
         from jax._src.pallas.triton import pallas_call_registration as reg
     except ImportError:  # pragma: no cover - private API moved
