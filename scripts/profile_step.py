@@ -108,7 +108,7 @@ def main(argv=None) -> int:
     import numpy as np
     from mujoco import mjx
 
-    from hqp_jax import controller, dynamics, ipm, sim
+    from hqp_jax import active_set_kernel, controller, dynamics, ipm, qp_kernel, sim
     from hqp_jax import qp as qpmod
     from hqp_jax import robot as robot_mod
 
@@ -234,6 +234,14 @@ def main(argv=None) -> int:
                     pr, lo, jnp.zeros_like(lo), capacity=c, kkt_method=k)[0]), problem, lower)
             except Exception as e:  # noqa: BLE001
                 failed(name, e)
+        # The fused step at one warp per env (its default is 2; qp_kernel's and the sweep
+        # kernel's 1 warp were the fastest of 1/2/4 for qp_kernel on an H200, 2026-12-15).
+        name = "active_set level QP (capacity 15, fused, 1 warp)"
+        try:
+            timeit(name, jax.vmap(lambda pr, lo: active_set_kernel.solve(
+                pr, lo, jnp.zeros_like(lo), capacity=15, num_warps=1)[0]), problem, lower)
+        except Exception as e:  # noqa: BLE001
+            failed(name, e)
         # The two KKT methods on the same guesses: same certificate, x to float32 round-off.
         try:
             both = [jax.jit(jax.vmap(lambda pr, lo, k=k: qpmod.active_set_solve(
@@ -257,6 +265,12 @@ def main(argv=None) -> int:
                    jax.vmap(lambda pr, s=s: ipm.solve(pr, s).x), problem)
         timeit("admm level QP (default)",
                jax.vmap(lambda pr: qpmod.solve(pr, qpmod.ADMMSettings()).x), problem)
+        # The same ADMM as one kernel (hqp_jax.qp_kernel), with its default 3 polish rounds and
+        # with 1 (the rounds are most of its time on a GPU).
+        for rounds in (3, 1):
+            s = qpmod.ADMMSettings(polish_rounds=rounds)
+            timeit(f"admm level QP (qp_kernel, {rounds} polish rounds)",
+                   jax.vmap(lambda pr, s=s: qp_kernel.solve(pr, s).x), problem)
 
     if a.json:
         pathlib.Path(a.json).parent.mkdir(parents=True, exist_ok=True)
