@@ -306,12 +306,12 @@ def _solve_padded(P, q, A, l, u, x0, z0, y0, *, n: int, m: int, s: qpmod.ADMMSet
         u_inf, Adx >= -eps_d, jnp.where(l_inf, Adx <= eps_d, jnp.abs(Adx) <= eps_d)))
     dinf = ((nx > tiny) & (_norm(_mv(P, dx)) <= eps_d) & (jnp.sum(q * dx) <= -eps_d)
             & _all(row_ok))
-    # Typed constants: Pallas's Triton lowering gives a select between two weak-typed literals
-    # the predicate's i1 type, which the GPU's Triton parser refuses (tests/triton_verify.py).
-    c = lambda v: jnp.asarray(v, dtype)  # noqa: E731
-    status = jnp.where(~ok, c(qpmod.NON_FINITE), jnp.where(solved, c(qpmod.SOLVED), jnp.where(
-        pinf, c(qpmod.PRIMAL_INFEASIBLE), jnp.where(dinf, c(qpmod.DUAL_INFEASIBLE),
-                                                    c(qpmod.MAX_ITER)))))
+    # Typed constants: Pallas's Triton lowering gives a weak-typed Python-scalar case of a 0-d
+    # where the predicate's i1 type, which the GPU's Triton parser refuses (tests/triton_verify.py).
+    const = lambda v: jnp.asarray(v, dtype)  # noqa: E731
+    status = jnp.where(~ok, const(qpmod.NON_FINITE), jnp.where(solved, const(qpmod.SOLVED), (
+        jnp.where(pinf, const(qpmod.PRIMAL_INFEASIBLE), jnp.where(
+            dinf, const(qpmod.DUAL_INFEASIBLE), const(qpmod.MAX_ITER))))))
     x, z, y = jnp.where(ok, x, x0), jnp.where(ok, z, z0), jnp.where(ok, y, y0)
     prim, dual = jnp.where(ok, prim, 0.0), jnp.where(ok, dual, 0.0)
     return x, z, y, prim, dual, status, (polished & ok).astype(dtype)

@@ -234,8 +234,8 @@ def main(argv=None) -> int:
                     pr, lo, jnp.zeros_like(lo), capacity=c, kkt_method=k)[0]), problem, lower)
             except Exception as e:  # noqa: BLE001
                 failed(name, e)
-        # The fused step at one warp per env (its default is 2; qp_kernel's and the sweep
-        # kernel's 1 warp were the fastest of 1/2/4 for qp_kernel on an H200, 2026-12-15).
+        # The fused step at one warp per env (its default is 2; the sweep kernel runs 1, and
+        # for qp_kernel 1 warp was the fastest of 1/2/4 on an H200, 2026-12-15).
         name = "active_set level QP (capacity 15, fused, 1 warp)"
         try:
             timeit(name, jax.vmap(lambda pr, lo: active_set_kernel.solve(
@@ -269,8 +269,11 @@ def main(argv=None) -> int:
         # with 1 (the rounds are most of its time on a GPU).
         for rounds in (3, 1):
             s = qpmod.ADMMSettings(polish_rounds=rounds)
-            timeit(f"admm level QP (qp_kernel, {rounds} polish rounds)",
-                   jax.vmap(lambda pr, s=s: qp_kernel.solve(pr, s).x), problem)
+            name = f"admm level QP (qp_kernel, {rounds} polish rounds)"
+            try:
+                timeit(name, jax.vmap(lambda pr, s=s: qp_kernel.solve(pr, s).x), problem)
+            except Exception as e:  # noqa: BLE001
+                failed(name, e)
 
     if a.json:
         pathlib.Path(a.json).parent.mkdir(parents=True, exist_ok=True)

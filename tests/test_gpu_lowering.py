@@ -10,28 +10,32 @@ from triton_verify import verified
 from hqp_jax import controller, dynamics, qp, sim
 from hqp_jax import robot as robot_mod
 
+# config → (controller keywords, the file of the kernel each of its 3 levels must lower; the
+# two null spaces between levels are nullspace.py's Gram–Schmidt kernel in every config)
 CONFIGS = {
-    "default": {},  # kkt="sweep" on a GPU, Gram–Schmidt null spaces
-    "fused": {"kkt": "fused"},  # the active-set step as one kernel
-    "admm": {"qp": qp.ADMMSettings(grad="implicit")},  # ADMM levels through qp_kernel
+    "default": ({}, "kkt.py"),  # kkt="sweep" on a GPU
+    "fused": ({"kkt": "fused"}, "active_set_kernel.py"),  # the active-set step as one kernel
+    "admm": ({"qp": qp.ADMMSettings(grad="implicit")}, "qp_kernel.py"),  # ADMM levels
 }
 
 
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize("name", sorted(CONFIGS))
 def test_gpu_rollout_triton_modules_verify(name, monkeypatch):
+    kw, level_kernel = CONFIGS[name]
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     with jax.enable_x64(False):
         robot = robot_mod.load()
         mx = dynamics.put_model(robot)
         ctrl = controller.paper_controller(robot, "rhqp", batch_axis=sim.BATCH_AXIS,
-                                           **CONFIGS[name])
+                                           **kw)
         ref = sim.home_tracking(ctrl, mx)
         devices = tuple(jax.devices())[:1]
         fn = sim.rollout_fn(ctrl, 3, (), None, devices)
         args = sim.shard_args(devices, mx, sim.random_inputs(robot, 8, seed=0), ref)
         with verified() as errors:
             text = fn.trace(*args).lower(lowering_platforms=("cuda",)).as_text()
-    assert errors.lowered >= 3, errors.lowered  # the kernels were lowered, not plain JAX
     assert errors == []
-    assert text.count("__gpu$xla.gpu.triton") >= 3
+    files = sorted(k.rsplit("/", 1)[-1].split(":")[0] for k in errors.kernels)
+    assert files == sorted([level_kernel] * 3 + ["nullspace.py"] * 2), errors.kernels
+    assert text.count("__gpu$xla.gpu.triton") == errors.lowered == 5
