@@ -30,8 +30,9 @@ JAX ops), ``"auto"`` (``"pallas"`` on a GPU, ``"xla"`` elsewhere).
 
 Measured (float32, 16 384 envs, 2026-12-15): no faster than the sweep it replaces — one level
 step 78.1 vs 70.9 ns/env and the whole cascade 355.3 vs 354.1 ns/env on an H100, rollouts
-1.38 vs 1.48 × 10⁶ steps/s on an H200 — so ``CascadeConfig(kkt="auto")`` keeps the sweep and
-this kernel is opt-in (``kkt="fused"``).
+1.38 vs 1.48 × 10⁶ steps/s on an H200, all at this kernel's default 2 warps per program (the
+sweep runs 1; a 1-warp comparison is in ``scripts/profile_step.py``, not yet run on a GPU) — so
+``CascadeConfig(kkt="auto")`` keeps the sweep and this kernel is opt-in (``kkt="fused"``).
 """
 
 from __future__ import annotations

@@ -11,8 +11,9 @@ polish, OSQP residuals, infeasibility certificates and status codes (the math is
 its matrices loaded once into registers, every iteration on-chip, one write of the answer.
 Measured (one H200, float32, 2026-12-15): 8.95 × 10⁶ cascade-level QPs/s (15 × 30) at batch
 262 144, 4.1× ``qp.solve`` on the same machine; one warp per QP is the fastest (2 warps 5.1,
-4 warps 2.7 × 10⁶). The polish is most of it: with ``polish_rounds=1`` 1.89 × 10⁷ /s on an
-H100 (each round is a serial chain of masked reductions: Gram product, Cholesky, substitutions).
+4 warps 2.7 × 10⁶); the corpus's 27 × 54 level QPs (padded to 32 × 64) 1.83 × 10⁶ /s. The
+polish is most of it: with ``polish_rounds=1`` 1.89 × 10⁷ cascade-level QPs/s in one H100 run
+(each round is a serial chain of masked reductions: Gram product, Cholesky, substitutions).
 
 Differences from :func:`hqp_jax.qp.solve` (round-off only):
 
