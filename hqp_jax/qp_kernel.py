@@ -14,8 +14,20 @@ Measured (one H200, float32, 2026-12-15): 8.95 × 10⁶ cascade-level QPs/s (15 
 4 warps 2.7 × 10⁶); the corpus's 27 × 54 level QPs (padded to 32 × 64) 1.83 × 10⁶ /s. The
 polish is most of it: with ``polish_rounds=1`` 1.89 × 10⁷ cascade-level QPs/s in one H100 run
 (each round is a serial chain of masked reductions: Gram product, Cholesky, substitutions).
+Those figures are of the fixed-round polish (``early_stop=False``). Since 2026-12-20 the
+default polish stops per QP as :mod:`hqp_jax.native`'s does (below): on the cascade's rHQP
+level QPs (float32 and float64, 12 states) it runs one round of the three, so it should come
+near the one-round figure at the three rounds' accuracy — not yet measured on a GPU.
 
 Differences from :func:`hqp_jax.qp.solve` (round-off only):
+
+* the polish stops early (``early_stop=True``, the default; :func:`_polish`): a round whose
+  active set is the last round's reuses its factor, the refinement stops at its fixed point
+  (16 ε relative), and the rounds stop once an accepted round's active set comes back with
+  its refinement converged. One program per QP, so each QP stops on its own; ``"xla"`` under
+  ``vmap`` runs to the batch's last. On the CPU (float64, ``bench_qp.py --solver kernel``, 40
+  cascade states, 500 corpus QPs) the fractions within 1e-6 of DAQP and SOLVED were those of
+  ``qp.solve`` on every kind;
 
 * ``K⁻¹`` is an explicit inverse by Gauss–Jordan sweeps with diagonal pivoting
   (:func:`hqp_jax.kkt._sweep_inverse`; valid without row exchanges: K is positive definite)
@@ -46,6 +58,7 @@ Non-finite input: status ``NON_FINITE``, the sanitized warm start as output, zer
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -58,7 +71,7 @@ __all__ = ["IMPLS", "resolve", "solve"]
 
 IMPLS = ("auto", "pallas", "interpret", "xla")
 _NUM_WARPS = 1  # one warp per QP: a 32 × 16 block is 16 registers per thread
-_INFO = 16  # (prim, dual, status, polished) packed in one power-of-two vector
+_INFO = 16  # (prim, dual, status, polished, rounds) packed in one power-of-two vector
 
 
 def resolve(impl: str) -> str:
@@ -167,12 +180,13 @@ def _cho_solve(L, b, n):
 # one padded QP
 
 
-def _solve_padded(P, q, A, l, u, x0, z0, y0, *, n: int, m: int, s: qpmod.ADMMSettings):
+def _solve_padded(P, q, A, l, u, x0, z0, y0, *, n: int, m: int, s: qpmod.ADMMSettings,
+                  early_stop: bool = True):
     """The whole solve of one padded QP (N, M as above); returns padded ``x, z, y`` and
-    ``(prim, dual, status, polished)`` as scalars of the data's dtype."""
+    ``(prim, dual, status, polished, rounds)`` as scalars of the data's dtype (``rounds``: the
+    polish rounds run, a diagnostic)."""
     N, M = q.shape[0], l.shape[0]
     dtype = q.dtype
-    prho, delta = qpmod._polish_params(s, dtype)
     rN = lax.broadcasted_iota(jnp.int32, (N, N), 0)
     cN = lax.broadcasted_iota(jnp.int32, (N, N), 1)
     eye = rN == cN
@@ -244,49 +258,11 @@ def _solve_padded(P, q, A, l, u, x0, z0, y0, *, n: int, m: int, s: qpmod.ADMMSet
 
     x, z, y = unscale(xs, zs, ys)
     prim, dual, ptol, dtol = residuals(x, z, y)
-    polished = jnp.zeros((), bool)
+    polished, rounds = jnp.zeros((), bool), jnp.zeros((), jnp.int32)
     if s.polish:
-        cx, cz, cy = xs, zs, ys
-        for _ in range(s.polish_rounds):
-            # qp._polish on the scaled problem: OSQP's active set, then the proximal method
-            # of multipliers with one inverse of P~ + δI + ρ_p A~ᵀ W A~
-            lower = (cz - ls < -cy) & ~eq
-            upper = (us - cz < cy) & ~eq & ~lower
-            lower = lower | (eq & (cy < 0))
-            upper = upper | (eq & (cy >= 0))
-            act = jnp.where(lower | upper, 1.0, 0.0).astype(dtype)
-            b = jnp.where(lower, jnp.where(_fin(ls), ls, 0.0), 0.0) + jnp.where(
-                upper, jnp.where(_fin(us), us, 0.0), 0.0)
-            Aw = act[:, None] * As
-            # a Cholesky solve, not an inverse: the penalty ρ_p makes K_p ill-conditioned
-            # (~ρ_p/δ), benignly so for triangular solves but not for an explicit inverse,
-            # whose error in A~x then returns ρ_p-amplified in y (measured: rejected polishes)
-            Lp = _cholesky(Ps + jnp.where(eye, delta, 0.0) + _gram(As, prho * act, n), n, eye,
-                           pad2)
-            rhs0 = prho * _mtv(Aw, b) - qs
-
-            def prox(_, v, Lp=Lp, rhs0=rhs0, Aw=Aw, act=act, b=b):
-                px, py = v
-                px = _cho_solve(Lp, delta * px + rhs0 - _mtv(Aw, py), n)
-                return px, act * (py + prho * (_mv(As, px) - b))
-
-            px, py = lax.fori_loop(0, s.polish_iters, prox, (cx, act * cy))
-            pz = jnp.clip(_mv(As, px), ls, us)
-            ox, oz, oy = unscale(px, pz, py)
-            prim_p, dual_p, ptol_p, dtol_p = residuals(ox, oz, oy)
-            tol_p = s.eps_abs + s.eps_rel * ptol_p
-            tol_d = s.eps_abs + s.eps_rel * dtol_p
-            sign_ok = _all(jnp.where(lower & ~eq, oy <= tol_d, True)) & _all(
-                jnp.where(upper & ~eq, oy >= -tol_d, True))
-            finite = _all(_fin(ox)) & _all(_fin(oy))
-            acc = (finite & sign_ok & (prim_p <= jnp.maximum(prim, tol_p))
-                   & (dual_p <= jnp.maximum(dual, tol_d)))
-            x, z, y = (jnp.where(acc, a, b_) for a, b_ in ((ox, x), (oz, z), (oy, y)))
-            prim, dual = jnp.where(acc, prim_p, prim), jnp.where(acc, dual_p, dual)
-            ptol, dtol = jnp.where(acc, ptol_p, ptol), jnp.where(acc, dtol_p, dtol)
-            polished = polished | acc
-            cx = jnp.where(_fin(px), px, 0.0)
-            cz, cy = _mv(As, cx), jnp.where(_fin(py), py, 0.0)
+        x, z, y, prim, dual, ptol, dtol, polished, rounds = _polish(
+            Ps, qs, As, ls, us, eq, (xs, zs, ys), (x, z, y), (prim, dual, ptol, dtol),
+            unscale, residuals, n=n, s=s, early_stop=early_stop)
     solved = (prim <= s.eps_abs + s.eps_rel * ptol) & (dual <= s.eps_abs + s.eps_rel * dtol)
 
     # OSQP's infeasibility certificates on the last iterate differences (qp._certificates)
@@ -315,13 +291,154 @@ def _solve_padded(P, q, A, l, u, x0, z0, y0, *, n: int, m: int, s: qpmod.ADMMSet
             dinf, const(qpmod.DUAL_INFEASIBLE), const(qpmod.MAX_ITER))))))
     x, z, y = jnp.where(ok, x, x0), jnp.where(ok, z, z0), jnp.where(ok, y, y0)
     prim, dual = jnp.where(ok, prim, 0.0), jnp.where(ok, dual, 0.0)
-    return x, z, y, prim, dual, status, (polished & ok).astype(dtype)
+    return (x, z, y, prim, dual, status, (polished & ok).astype(dtype),
+            (rounds * ok.astype(jnp.int32)).astype(dtype))
 
 
-def _pack(prim, dual, status, polished, dtype):
+class _Round(NamedTuple):
+    """The carry of the polish's rounds (one padded QP, scaled candidate, unscaled answer)."""
+    k: jax.Array  # () int32, rounds run
+    done: jax.Array  # () bool, an accepted round's active set came back with its refinement
+    #                converged: the rounds left would only repeat that fixed point
+    lower: jax.Array  # (M,) 0/1, the last round's active set (Lp, rhs0, act, b: its factor)
+    upper: jax.Array
+    Lp: jax.Array  # (N, N) Cholesky factor of P~ + δI + ρ_p A~ᵀ W A~
+    rhs0: jax.Array  # (N,) ρ_p A~ᵀ W b − q~
+    act: jax.Array  # (M,) 0/1, W's diagonal
+    b: jax.Array  # (M,) the active bounds
+    acc: jax.Array  # () bool, the last round's point was accepted
+    conv: jax.Array  # () bool, the last round's refinement converged
+    cand: tuple  # (x~, z~, y~), the scaled candidate the next round reads its set off
+    out: tuple  # (x, z, y), the unscaled answer
+    res: tuple  # (prim, dual, ptol, dtol) of the answer
+    polished: jax.Array  # () bool, some round's point was accepted
+
+
+def _polish(Ps, qs, As, ls, us, eq, cand, out, res, unscale, residuals, *, n, s, early_stop):
+    """qp._polish's rounds on the scaled problem, optionally with :mod:`hqp_jax.native`'s
+    early stops.
+
+    A round reads OSQP's active set off the candidate, factors ``K_p = P~ + δI + ρ_p A~ᵀ W A~``
+    (W: the active rows) and runs up to ``polish_iters`` steps of the proximal method of
+    multipliers ``K_p x⁺ = δ x + ρ_p A~ᵀ W b − q~ − A~ᵀ W y``, ``y⁺ = W (y + ρ_p (A~ x⁺ − b))``;
+    its point replaces the answer if it is finite, its multipliers have the bounds' signs and
+    its residuals are no worse. ``early_stop`` (static), per QP (one kernel program), as
+    ``admm.cc`` does: a round whose active set is the last round's reuses the factor (the same
+    matrix, bit for bit); the refinement stops once a step is at round-off (16 ε relative:
+    ``A~Δx`` on the active rows, ``Δy``, ``P~Δx`` and ``δΔx``; the step is then the active
+    set's KKT point); the rounds stop once an accepted round's set comes back with its
+    refinement converged. ``qp.solve`` (fixed shapes) runs on to no effect there: the two
+    differ by round-off. Without it: ``polish_rounds`` rounds of ``polish_iters`` steps, as
+    ``qp.solve``. Returns the answer, its residuals, the polished flag and the rounds run."""
+    N = qs.shape[0]
+    dtype = qs.dtype
+    prho, delta = qpmod._polish_params(s, dtype)
+    tol = 16.0 * float(jnp.finfo(dtype).eps)
+    rN = lax.broadcasted_iota(jnp.int32, (N, N), 0)
+    cN = lax.broadcasted_iota(jnp.int32, (N, N), 1)
+    eye = rN == cN
+    pad2 = (rN >= n) | (cN >= n)
+    qs_max = _norm(qs)
+    one, zero = jnp.ones((), dtype), jnp.zeros((), dtype)
+    false = jnp.zeros((), bool)
+
+    def factor(lower, upper):
+        act = jnp.where(lower | upper, one, zero)
+        b = jnp.where(lower, jnp.where(_fin(ls), ls, zero), zero) + jnp.where(
+            upper, jnp.where(_fin(us), us, zero), zero)
+        # a Cholesky solve, not an inverse: the penalty ρ_p makes K_p ill-conditioned
+        # (~ρ_p/δ), benignly so for triangular solves but not for an explicit inverse,
+        # whose error in A~x then returns ρ_p-amplified in y (measured: rejected polishes)
+        Lp = _cholesky(Ps + jnp.where(eye, delta, zero) + _gram(As, prho * act, n), n, eye,
+                       pad2)
+        return Lp, prho * _mtv(As, act * b) - qs, act, b
+
+    def prox(Lp, rhs0, act, b, px, py):
+        """One step; ``A~ᵀ W y`` is ``A~ᵀ y`` (y is 0 off the active set)."""
+        t = _mtv(As, py)
+        xn = _cho_solve(Lp, delta * px + rhs0 - t, n)
+        oz = _mv(As, xn)
+        return xn, act * (py + prho * (oz - b)), oz, t
+
+    def refine(Lp, rhs0, act, b, px, py):
+        py = act * py
+        if not early_stop:
+            px, py = lax.fori_loop(0, s.polish_iters, lambda _, v: prox(
+                Lp, rhs0, act, b, *v)[:2], (px, py))
+            return px, py, false
+        b_max = _norm(b)
+
+        def step(v):
+            k, _, px, py, zo = v
+            xn, yn, oz, t = prox(Lp, rhs0, act, b, px, py)
+            zm = jnp.maximum(b_max, _norm(act * oz))
+            small = ((k > 0) & (_norm(act * (oz - zo)) <= tol * zm)
+                     & (_norm(yn - py) <= tol * jnp.maximum(_norm(yn), prho * zm)))
+            dx = xn - px
+            scale = tol * jnp.maximum(jnp.maximum(qs_max, _norm(t)), _norm(_mv(Ps, xn)))
+            conv = small & (_norm(_mv(Ps, dx)) <= scale) & (delta * _norm(dx) <= scale)
+            return k + 1, conv, xn, yn, oz
+
+        v = (jnp.zeros((), jnp.int32), false, px, py, jnp.zeros_like(py))
+        _, conv, px, py, _ = lax.while_loop(
+            lambda v: (v[0] < s.polish_iters) & ~v[1], step, v)
+        return px, py, conv
+
+    def active_set(r: _Round):
+        _, cz, cy = r.cand
+        lower = (cz - ls < -cy) & ~eq
+        upper = (us - cz < cy) & ~eq & ~lower
+        return lower | (eq & (cy < 0)), upper | (eq & (cy >= 0))
+
+    def run(r: _Round, lower, upper, factors) -> _Round:
+        Lp, rhs0, act, b = factors
+        px, py, conv = refine(Lp, rhs0, act, b, r.cand[0], r.cand[2])
+        pz = jnp.clip(_mv(As, px), ls, us)
+        ox, oz, oy = unscale(px, pz, py)
+        prim_p, dual_p, ptol_p, dtol_p = residuals(ox, oz, oy)
+        prim, dual, ptol, dtol = r.res
+        tol_p = s.eps_abs + s.eps_rel * ptol_p
+        tol_d = s.eps_abs + s.eps_rel * dtol_p
+        sign_ok = _all(jnp.where(lower & ~eq, oy <= tol_d, True)) & _all(
+            jnp.where(upper & ~eq, oy >= -tol_d, True))
+        finite = _all(_fin(ox)) & _all(_fin(oy))
+        acc = (finite & sign_ok & (prim_p <= jnp.maximum(prim, tol_p))
+               & (dual_p <= jnp.maximum(dual, tol_d)))
+        pick = lambda a, b_: tuple(jnp.where(acc, u, v) for u, v in zip(a, b_, strict=True))  # noqa: E731
+        nx = jnp.where(_fin(px), px, zero)
+        return _Round(r.k + 1, r.done, jnp.where(lower, one, zero), jnp.where(upper, one, zero),
+                      Lp, rhs0, act, b, acc, conv,
+                      (nx, _mv(As, nx), jnp.where(_fin(py), py, zero)),
+                      pick((ox, oz, oy), r.out), pick((prim_p, dual_p, ptol_p, dtol_p), r.res),
+                      r.polished | acc)
+
+    def one_round(r: _Round) -> _Round:
+        lower, upper = active_set(r)
+        same = ((r.k > 0) & _all(jnp.where(lower, one, zero) == r.lower)
+                & _all(jnp.where(upper, one, zero) == r.upper))
+        factors = lax.cond(same, lambda: (r.Lp, r.rhs0, r.act, r.b),
+                           lambda: factor(lower, upper))
+        # (branch outputs are the carry's own values: Pallas's Triton lowering cannot yield a
+        # constant out of a branch)
+        stop = same & r.acc & r.conv
+        return lax.cond(stop, lambda r: r, lambda r: run(r, lower, upper, factors),
+                        r)._replace(done=stop)
+
+    r = _Round(jnp.zeros((), jnp.int32), false, jnp.zeros_like(ls), jnp.zeros_like(ls),
+               jnp.where(eye, one, zero), jnp.zeros_like(qs), jnp.zeros_like(ls),
+               jnp.zeros_like(ls), false, false, cand, out, res, false)
+    if early_stop:
+        r = lax.while_loop(lambda r: (r.k < s.polish_rounds) & ~r.done, one_round, r)
+    else:
+        for _ in range(s.polish_rounds):
+            lower, upper = active_set(r)
+            r = run(r, lower, upper, factor(lower, upper))
+    return (*r.out, *r.res, r.polished, r.k)
+
+def _pack(prim, dual, status, polished, rounds, dtype):
     i = lax.broadcasted_iota(jnp.int32, (_INFO,), 0)
-    return jnp.where(i == 0, prim, jnp.where(i == 1, dual, jnp.where(
-        i == 2, status, jnp.where(i == 3, polished, 0.0)))).astype(dtype)
+    return jnp.where(i == 0, prim, jnp.where(i == 1, dual, jnp.where(i == 2, status, jnp.where(
+        i == 3, polished, jnp.where(i == 4, rounds, 0.0))))).astype(dtype)
 
 
 # --------------------------------------------------------------------------------------------
@@ -344,13 +461,13 @@ def _pad_problem(qp: qpmod.QP, warm: qpmod.QPState | None):
     return args, n, m, dtype
 
 
-def _solve_fwd_only(settings: qpmod.ADMMSettings, impl: str, num_warps: int, qp: qpmod.QP,
-                    warm: qpmod.QPState | None) -> qpmod.QPSolution:
+def _solve_fwd_only(settings: qpmod.ADMMSettings, impl: str, num_warps: int, early_stop: bool,
+                    qp: qpmod.QP, warm: qpmod.QPState | None) -> qpmod.QPSolution:
     args, n, m, dtype = _pad_problem(qp, warm)
     N, M = args[1].shape[0], args[3].shape[0]
-    body = functools.partial(_solve_padded, n=n, m=m, s=settings)
+    body = functools.partial(_solve_padded, n=n, m=m, s=settings, early_stop=early_stop)
     if impl == "xla":
-        x, z, y, prim, dual, status, polished = body(*args)
+        x, z, y, prim, dual, status, polished, _ = body(*args)
     else:
         from jax.experimental import pallas as pl
 
@@ -374,16 +491,16 @@ def _solve_fwd_only(settings: qpmod.ADMMSettings, impl: str, num_warps: int, qp:
                             polished > 0.5)
 
 
-def _fwd(settings, impl, num_warps, qp, warm):
-    sol = _solve_fwd_only(settings, impl, num_warps, qp, warm)
+def _fwd(settings, impl, num_warps, early_stop, qp, warm):
+    sol = _solve_fwd_only(settings, impl, num_warps, early_stop, qp, warm)
     return sol, (qp, sol, warm)
 
 
-def _bwd(settings, impl, num_warps, res, g):
+def _bwd(settings, impl, num_warps, early_stop, res, g):
     return qpmod._solve_implicit_bwd(settings, res, g)
 
 
-_solve = jax.custom_vjp(_solve_fwd_only, nondiff_argnums=(0, 1, 2))
+_solve = jax.custom_vjp(_solve_fwd_only, nondiff_argnums=(0, 1, 2, 3))
 _solve.defvjp(_fwd, _bwd)
 
 
@@ -392,7 +509,7 @@ _DEFAULT = qpmod.ADMMSettings()
 
 def solve(qp: qpmod.QP, settings: qpmod.ADMMSettings = _DEFAULT,
           warm: qpmod.QPState | None = None, impl: str = "auto",
-          num_warps: int = _NUM_WARPS) -> qpmod.QPSolution:
+          num_warps: int = _NUM_WARPS, early_stop: bool = True) -> qpmod.QPSolution:
     """:func:`hqp_jax.qp.solve` as one fused kernel (same arguments, same result record).
 
     Args:
@@ -402,6 +519,10 @@ def solve(qp: qpmod.QP, settings: qpmod.ADMMSettings = _DEFAULT,
         warm: optional :class:`~hqp_jax.qp.QPState` warm start.
         impl: static, ``"auto"`` | ``"pallas"`` | ``"interpret"`` | ``"xla"`` (module docstring).
         num_warps: static, Triton warps per program (``"pallas"`` only).
+        early_stop: static, the polish's per-QP early stops (:func:`_polish`; the two differ
+            by round-off). ``False``: the fixed rounds of ``qp.solve``, the form measured on
+            GPUs before 2026-12-20 (the early-stop form's Triton module passes MLIR's verifier
+            on the CPU but has not yet been compiled on a GPU).
 
     Returns:
         :class:`~hqp_jax.qp.QPSolution`, unscaled, OSQP's infinity-norm residuals.
@@ -409,4 +530,6 @@ def solve(qp: qpmod.QP, settings: qpmod.ADMMSettings = _DEFAULT,
     impl = resolve(impl)
     if not (isinstance(num_warps, int) and num_warps >= 1):
         raise ValueError(f"num_warps must be a positive int, got {num_warps!r}")
-    return _solve(settings, impl, num_warps, qp, warm)
+    if not isinstance(early_stop, bool):
+        raise ValueError(f"early_stop must be a bool, got {early_stop!r}")
+    return _solve(settings, impl, num_warps, early_stop, qp, warm)

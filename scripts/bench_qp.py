@@ -99,6 +99,8 @@ def parse_args(argv=None):
                         "its plain-JAX form elsewhere) or hqp_jax.ipm (interior point)")
     p.add_argument("--num-warps", type=int, default=1,
                    help="Triton warps per QP of --solver kernel")
+    p.add_argument("--no-early-stop", action="store_true",
+                   help="--solver kernel with the polish's fixed rounds (early_stop=False)")
     p.add_argument("--ipm-iters", type=int, default=50, help="IPMSettings.iters")
     p.add_argument("--ipm-no-polish", action="store_true",
                    help="IPMSettings.polish = False (default: the active-set polish on)")
@@ -361,6 +363,7 @@ class Kernel:
 
     admm: object
     num_warps: int = 1
+    early_stop: bool = True
 
 
 def solve_any(qp, settings, warm=None):
@@ -374,7 +377,8 @@ def solve_any(qp, settings, warm=None):
     if isinstance(settings, Native):
         return native.solve(qp, settings.admm, warm)
     if isinstance(settings, Kernel):
-        return qp_kernel.solve(qp, settings.admm, warm, num_warps=settings.num_warps)
+        return qp_kernel.solve(qp, settings.admm, warm, num_warps=settings.num_warps,
+                               early_stop=settings.early_stop)
     return qpmod.solve(qp, settings, warm)
 
 
@@ -617,7 +621,8 @@ def print_report(out: dict) -> None:
               f"polish={s['polish']}")
     else:
         name = {"native": "ADMM (hqp_jax.native C++ kernel)",
-                "kernel": "ADMM (hqp_jax.qp_kernel Pallas kernel)"}.get(
+                "kernel": "ADMM (hqp_jax.qp_kernel Pallas kernel, early_stop="
+                          f"{out['config'].get('early_stop', True)})"}.get(
                     out["config"].get("solver"), "ADMM")
         print(f"settings: {name}, iters={s['iters']} rho={s['rho']} ruiz={s['ruiz_iters']} "
               f"polish={s['polish']} rounds={s['polish_rounds']} "
@@ -711,7 +716,7 @@ def main(argv=None) -> int:
                   "--solver native (same iterations)", flush=True)
             a.skip_sweep = True
     if a.solver == "kernel":
-        settings = Kernel(settings, a.num_warps)
+        settings = Kernel(settings, a.num_warps, not a.no_early_stop)
         if not a.skip_sweep:
             print("[bench_qp] the iteration sweep runs hqp_jax.qp's iterate: skipped for "
                   "--solver kernel (same iterations)", flush=True)
@@ -738,6 +743,7 @@ def main(argv=None) -> int:
         config=dict(
             argv=sys.argv[1:] if argv is None else list(argv), source=a.source,
             dtype=a.dtype, device=a.device, solver=a.solver, num_warps=a.num_warps,
+            early_stop=not a.no_early_stop,
             n_solves=a.n_solves,
             sweep=a.sweep,
             batches=a.batches, chunk=a.chunk, refs=a.refs, quick=a.quick,

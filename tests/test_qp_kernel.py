@@ -81,6 +81,53 @@ def test_interpret_kernel_equals_its_body():
         assert np.max(np.abs(np.asarray(a.x[0]) - xr)) <= 1e-6 * max(1.0, np.max(np.abs(xr)))
 
 
+
+def _rounds(Q, s, early_stop=True):
+    """The polish rounds the kernel's body ran on one QP (its diagnostic output)."""
+    args, n, m, _ = qp_kernel._pad_problem(Q, None)
+    return int(qp_kernel._solve_padded(*args, n=n, m=m, s=s, early_stop=early_stop)[-1])
+
+
+@pytest.mark.timeout(200)
+def test_polish_stops_early_as_native_does():
+    """The polish's rounds stop once an accepted round's active set comes back with its
+    refinement converged (hqp_jax.native's rule; qp.solve runs its 3 rounds on to no effect).
+    Box-constrained QPs with active bounds (the cascade's rHQP levels are box-like and stop
+    there too): one round, the same bits with a budget of 3 or 20 rounds, x equal to
+    qp.solve's and to the fixed-round form's (early_stop=False: all 3 rounds) to 1e-10.
+    General active rows leave round-off of the penalized factor (ρ_p = 1e6) in P~Δx above the
+    16 ε test, so small_problem's rounds do not stop: all 3 run, as in qp.solve. The
+    refinement's own stop is not fooled by a direction P sees only at 1e-14 (below δ = 1e-9)
+    with a gradient on it, where each step moves x3 by ~g / δ: x as qp.solve's full refinement
+    to 1e-12 there."""
+    s, s20 = qp.ADMMSettings(), qp.ADMMSettings(polish_rounds=20)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        B = rng.normal(size=(8, 8))
+        A = np.vstack([np.eye(8), rng.normal(size=(4, 8))])
+        lim = np.r_[np.full(8, 0.5), np.full(4, 10.0)]
+        Q = qp.QP(*(jnp.asarray(v) for v in (B @ B.T / 8 + 0.5 * np.eye(8),
+                                               2.0 * rng.normal(size=8), A, -lim, lim)))
+        a, b = qp_kernel.solve(Q, s, impl="xla"), qp_kernel.solve(Q, s20, impl="xla")
+        assert int(a.status) == qp.SOLVED and _rounds(Q, s) == _rounds(Q, s20) == 1
+        assert np.sum(np.abs(np.asarray(a.x)) >= 0.5 - 1e-9) >= 3  # bounds are active
+        np.testing.assert_array_equal(np.asarray(a.x), np.asarray(b.x))
+        np.testing.assert_allclose(np.asarray(a.x), np.asarray(qp.solve(Q, s).x), rtol=0,
+                                   atol=1e-10)
+        fixed = qp_kernel.solve(Q, s, impl="xla", early_stop=False)
+        assert _rounds(Q, s, early_stop=False) == 3 and int(fixed.status) == qp.SOLVED
+        np.testing.assert_allclose(np.asarray(a.x), np.asarray(fixed.x), rtol=0, atol=1e-10)
+    assert _rounds(_qp(small_problem(0)), s) == 3
+    P = np.diag([1.0, 1.0, 1e-14])
+    q = np.array([1.0, -1.0, 1e-13])
+    u = np.array([0.5, 0.5, 100.0])
+    Q = qp.QP(*(jnp.asarray(v) for v in (P, q, np.eye(3), -u, u)))
+    a, b = jax.jit(qp.solve)(Q), jax.jit(qp_kernel.solve)(Q)
+    assert int(a.status) == int(b.status) == qp.SOLVED
+    assert float(a.x[2]) < -1e-3  # qp.solve's refinement did move x3
+    np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), rtol=0, atol=1e-12)
+
+
 @pytest.mark.timeout(200)
 def test_warm_start_and_float32():
     """A warm start from the solution stays there (1e-9); float32 has the XLA solver's
@@ -124,11 +171,14 @@ def test_non_finite_input_gradients_and_errors():
         qp_kernel.solve(Q, impl="cuda")
     with pytest.raises(ValueError, match="num_warps"):
         qp_kernel.solve(Q, num_warps=0)
+    with pytest.raises(ValueError, match="early_stop"):
+        qp_kernel.solve(Q, early_stop=1)
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
-def test_lowers_to_one_triton_kernel_for_cuda(dtype):
+@pytest.mark.parametrize("dtype,early_stop", [(jnp.float32, True), (jnp.float32, False),
+                                              (jnp.float64, True)])
+def test_lowers_to_one_triton_kernel_for_cuda(dtype, early_stop):
     """The batched solve lowers for a CUDA GPU (cross-platform lowering on this CPU: Pallas's
     Triton lowering runs, the Triton compile itself needs a GPU) to exactly one Triton kernel
     call: no per-iteration XLA ops remain outside it, and MLIR's verifier accepts the Triton
@@ -136,9 +186,11 @@ def test_lowers_to_one_triton_kernel_for_cuda(dtype):
     B, n, m = 4, 15, 30
     z = lambda *s: jnp.zeros(s, dtype)  # noqa: E731
     Q = qp.QP(z(B, n, n), z(B, n), z(B, m, n), z(B, m), z(B, m))
-    fn = jax.jit(jax.vmap(lambda Q: qp_kernel.solve(Q, impl="pallas")))
+    fn = jax.jit(jax.vmap(lambda Q: qp_kernel.solve(Q, impl="pallas", early_stop=early_stop)))
     with verified() as errors, jax.enable_x64(dtype == jnp.float64):  # float32: as on a GPU
         text = fn.trace(Q).lower(lowering_platforms=("cuda",)).as_text()
     assert errors.lowered == 1 and errors == []
     assert text.count("__gpu$xla.gpu.triton") == 1
-    assert "while" not in text  # the iterations are inside the kernel
+    # the iterations are inside the kernel (its Triton module, serialized in the text, has
+    # the polish's while loops: scf.while, not stablehlo.while)
+    assert "stablehlo.while" not in text
