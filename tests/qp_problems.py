@@ -23,6 +23,26 @@ def small_problem(seed=0):
 FIELDS = ("P", "q", "A", "l", "u")
 
 
+def assert_refines_slow_direction(solve):
+    """``solve`` (a jitted QP → QPSolution) keeps refining along a direction P sees only at
+    1e-14 (below the polish's δ = 1e-9) with a gradient on it, where each refinement step moves
+    x3 by ~g / δ: a stop that tested P Δx alone left x3 at -3.0e-4 where hqp_jax.qp.solve's
+    full refinement reaches -1.2e-3. Both SOLVED, x equal to qp.solve's to 1e-12."""
+    import jax
+    import jax.numpy as jnp
+
+    from hqp_jax import qp
+
+    P = np.diag([1.0, 1.0, 1e-14])
+    q = np.array([1.0, -1.0, 1e-13])
+    u = np.array([0.5, 0.5, 100.0])
+    Q = qp.QP(*(jnp.asarray(v) for v in (P, q, np.eye(3), -u, u)))
+    a, b = jax.jit(qp.solve)(Q), solve(Q)
+    assert int(a.status) == int(b.status) == qp.SOLVED
+    assert float(a.x[2]) < -1e-3  # qp.solve's refinement did move x3
+    np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), rtol=0, atol=1e-12)
+
+
 def padded_corpus_batch(C):
     """Corpus QPs (dicts) padded to one shape with ``qp_corpus.pad`` (each solution
     unchanged) and stacked: one compiled batch per solver instead of one compile per shape."""

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from qp_problems import assert_same_solve, padded_corpus_batch
+from qp_problems import assert_refines_slow_direction, assert_same_solve, padded_corpus_batch
 from qp_problems import small_problem as _small_problem
 
 from hqp_jax import native, qp, qp_corpus, reference
@@ -51,18 +51,10 @@ def test_matches_xla_admm_on_corpus():
 @pytest.mark.timeout(120)
 def test_polish_early_stop_keeps_refining_a_slow_direction():
     """The native polish stops refining at its fixed point; a direction that P sees only at
-    1e-14 (below the polish's delta = 1e-9) with a gradient on it is not one: each step moves
-    x3 by ~g / delta there. A stop that tested P dx alone left x3 at -3.0e-4 where the XLA
-    solver's full refinement reaches -1.2e-3 (both SOLVED): the stationarity residual
-    delta |dx| keeps it refining. Same x as hqp_jax.qp.solve to 1e-12."""
-    P = np.diag([1.0, 1.0, 1e-14])
-    q = np.array([1.0, -1.0, 1e-13])
-    u = np.array([0.5, 0.5, 100.0])
-    Q = qp.QP(*(jnp.asarray(v) for v in (P, q, np.eye(3), -u, u)))
-    a, b = jax.jit(qp.solve)(Q), jax.jit(native.solve)(Q)
-    assert int(a.status) == int(b.status) == qp.SOLVED
-    assert float(a.x[2]) < -1e-3  # the XLA solver's refinement did move x3
-    np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), rtol=0, atol=1e-12)
+    1e-14 (below the polish's delta = 1e-9) with a gradient on it is not one: the
+    stationarity residual delta |dx| keeps it refining (qp_problems' helper: x as
+    hqp_jax.qp.solve's to 1e-12)."""
+    assert_refines_slow_direction(jax.jit(native.solve))
 
 
 @pytest.mark.timeout(120)

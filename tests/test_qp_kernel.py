@@ -14,7 +14,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from qp_problems import assert_same_solve, padded_corpus_batch, small_problem
+from qp_problems import (
+    assert_refines_slow_direction,
+    assert_same_solve,
+    padded_corpus_batch,
+    small_problem,
+)
 from triton_verify import verified
 
 from hqp_jax import qp, qp_corpus, qp_kernel, reference
@@ -118,14 +123,7 @@ def test_polish_stops_early_as_native_does():
         assert _rounds(Q, s, early_stop=False) == 3 and int(fixed.status) == qp.SOLVED
         np.testing.assert_allclose(np.asarray(a.x), np.asarray(fixed.x), rtol=0, atol=1e-10)
     assert _rounds(_qp(small_problem(0)), s) == 3
-    P = np.diag([1.0, 1.0, 1e-14])
-    q = np.array([1.0, -1.0, 1e-13])
-    u = np.array([0.5, 0.5, 100.0])
-    Q = qp.QP(*(jnp.asarray(v) for v in (P, q, np.eye(3), -u, u)))
-    a, b = jax.jit(qp.solve)(Q), jax.jit(qp_kernel.solve)(Q)
-    assert int(a.status) == int(b.status) == qp.SOLVED
-    assert float(a.x[2]) < -1e-3  # qp.solve's refinement did move x3
-    np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), rtol=0, atol=1e-12)
+    assert_refines_slow_direction(jax.jit(qp_kernel.solve))
 
 
 @pytest.mark.timeout(200)
