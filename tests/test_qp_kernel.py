@@ -127,6 +127,29 @@ def test_polish_stops_early_as_native_does():
 
 
 @pytest.mark.timeout(200)
+def test_polish_early_stop_refactors_a_changed_active_set():
+    """After 2 ADMM iterations the first polish round reads a wrong active set off the iterate
+    (one round: not SOLVED); the next rounds change it, so each must factor its own K_p (a
+    stale factor gives another x), and they stop once it settles: 2–5 rounds of a budget of 6,
+    x equal to the fixed 6-round form's and qp.solve's to 1e-10, SOLVED."""
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        B = rng.normal(size=(8, 8))
+        A = np.vstack([np.eye(8), rng.normal(size=(4, 8))])
+        lim = np.r_[np.full(8, 0.5), np.full(4, 10.0)]
+        Q = qp.QP(*(jnp.asarray(v) for v in (B @ B.T / 8 + 0.5 * np.eye(8),
+                                               2.0 * rng.normal(size=8), A, -lim, lim)))
+        s1, s6 = (qp.ADMMSettings(iters=2, polish_rounds=r) for r in (1, 6))
+        assert int(qp_kernel.solve(Q, s1, impl="xla").status) != qp.SOLVED
+        a = qp_kernel.solve(Q, s6, impl="xla")
+        fixed = qp_kernel.solve(Q, s6, impl="xla", early_stop=False)
+        assert int(a.status) == int(fixed.status) == qp.SOLVED
+        assert 2 <= _rounds(Q, s6) <= 5
+        for other in (fixed.x, qp.solve(Q, s6).x):
+            np.testing.assert_allclose(np.asarray(a.x), np.asarray(other), rtol=0, atol=1e-10)
+
+
+@pytest.mark.timeout(200)
 def test_warm_start_and_float32():
     """A warm start from the solution stays there (1e-9); float32 has the XLA solver's
     float32 status and x within 1e-3 of float64. (Batches under vmap: the corpus test.)"""
