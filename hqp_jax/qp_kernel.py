@@ -28,7 +28,6 @@ Differences from :func:`hqp_jax.qp.solve` (round-off only):
   ``vmap`` runs to the batch's last. On the CPU (float64, ``bench_qp.py --solver kernel``, 40
   cascade states, 500 corpus QPs) the fractions within 1e-6 of DAQP and SOLVED were those of
   ``qp.solve`` on every kind;
-
 * ``K⁻¹`` is an explicit inverse by Gauss–Jordan sweeps with diagonal pivoting
   (:func:`hqp_jax.kkt._sweep_inverse`; valid without row exchanges: K is positive definite)
   instead of the inverse from a Cholesky factor; the polish keeps Cholesky solves (by masked
