@@ -260,8 +260,8 @@ def _solve_padded(P, q, A, l, u, x0, z0, y0, *, n: int, m: int, s: qpmod.ADMMSet
     polished, rounds = jnp.zeros((), bool), jnp.zeros((), jnp.int32)
     if s.polish:
         x, z, y, prim, dual, ptol, dtol, polished, rounds = _polish(
-            Ps, qs, As, ls, us, eq, (xs, zs, ys), (x, z, y), (prim, dual, ptol, dtol),
-            unscale, residuals, n=n, s=s, early_stop=early_stop)
+            Ps, qs, As, ls, us, eq, eye, pad2, (xs, zs, ys), (x, z, y),
+            (prim, dual, ptol, dtol), unscale, residuals, n=n, s=s, early_stop=early_stop)
     solved = (prim <= s.eps_abs + s.eps_rel * ptol) & (dual <= s.eps_abs + s.eps_rel * dtol)
 
     # OSQP's infeasibility certificates on the last iterate differences (qp._certificates)
@@ -313,7 +313,8 @@ class _Round(NamedTuple):
     polished: jax.Array  # () bool, some round's point was accepted
 
 
-def _polish(Ps, qs, As, ls, us, eq, cand, out, res, unscale, residuals, *, n, s, early_stop):
+def _polish(Ps, qs, As, ls, us, eq, eye, pad2, cand, out, res, unscale, residuals, *, n, s,
+            early_stop):
     """qp._polish's rounds on the scaled problem, optionally with :mod:`hqp_jax.native`'s
     early stops.
 
@@ -329,14 +330,9 @@ def _polish(Ps, qs, As, ls, us, eq, cand, out, res, unscale, residuals, *, n, s,
     refinement converged. ``qp.solve`` (fixed shapes) runs on to no effect there: the two
     differ by round-off. Without it: ``polish_rounds`` rounds of ``polish_iters`` steps, as
     ``qp.solve``. Returns the answer, its residuals, the polished flag and the rounds run."""
-    N = qs.shape[0]
     dtype = qs.dtype
     prho, delta = qpmod._polish_params(s, dtype)
     tol = 16.0 * float(jnp.finfo(dtype).eps)
-    rN = lax.broadcasted_iota(jnp.int32, (N, N), 0)
-    cN = lax.broadcasted_iota(jnp.int32, (N, N), 1)
-    eye = rN == cN
-    pad2 = (rN >= n) | (cN >= n)
     qs_max = _norm(qs)
     one, zero = jnp.ones((), dtype), jnp.zeros((), dtype)
     false = jnp.zeros((), bool)
@@ -384,10 +380,7 @@ def _polish(Ps, qs, As, ls, us, eq, cand, out, res, unscale, residuals, *, n, s,
         return px, py, conv
 
     def active_set(r: _Round):
-        _, cz, cy = r.cand
-        lower = (cz - ls < -cy) & ~eq
-        upper = (us - cz < cy) & ~eq & ~lower
-        return lower | (eq & (cy < 0)), upper | (eq & (cy >= 0))
+        return qpmod._active_set(r.cand[1], r.cand[2], ls, us, eq)
 
     def run(r: _Round, lower, upper, factors) -> _Round:
         Lp, rhs0, act, b = factors

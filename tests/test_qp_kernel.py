@@ -86,6 +86,15 @@ def test_interpret_kernel_equals_its_body():
         assert np.max(np.abs(np.asarray(a.x[0]) - xr)) <= 1e-6 * max(1.0, np.max(np.abs(xr)))
 
 
+def _box_qp(rng):
+    """A strictly convex 8-variable QP: a ±0.5 box (several bounds active at the solution)
+    and 4 general rows within ±10 (inactive)."""
+    B = rng.normal(size=(8, 8))
+    A = np.vstack([np.eye(8), rng.normal(size=(4, 8))])
+    lim = np.r_[np.full(8, 0.5), np.full(4, 10.0)]
+    return qp.QP(*(jnp.asarray(v) for v in (B @ B.T / 8 + 0.5 * np.eye(8),
+                                             2.0 * rng.normal(size=8), A, -lim, lim)))
+
 
 def _rounds(Q, s, early_stop=True):
     """The polish rounds the kernel's body ran on one QP (its diagnostic output)."""
@@ -108,11 +117,7 @@ def test_polish_stops_early_as_native_does():
     s, s20 = qp.ADMMSettings(), qp.ADMMSettings(polish_rounds=20)
     rng = np.random.default_rng(0)
     for _ in range(3):
-        B = rng.normal(size=(8, 8))
-        A = np.vstack([np.eye(8), rng.normal(size=(4, 8))])
-        lim = np.r_[np.full(8, 0.5), np.full(4, 10.0)]
-        Q = qp.QP(*(jnp.asarray(v) for v in (B @ B.T / 8 + 0.5 * np.eye(8),
-                                               2.0 * rng.normal(size=8), A, -lim, lim)))
+        Q = _box_qp(rng)
         a, b = qp_kernel.solve(Q, s, impl="xla"), qp_kernel.solve(Q, s20, impl="xla")
         assert int(a.status) == qp.SOLVED and _rounds(Q, s) == _rounds(Q, s20) == 1
         assert np.sum(np.abs(np.asarray(a.x)) >= 0.5 - 1e-9) >= 3  # bounds are active
@@ -133,12 +138,7 @@ def test_polish_early_stop_refactors_a_changed_active_set():
     stale factor gives another x), and they stop once it settles: 2–5 rounds of a budget of 6,
     x equal to the fixed 6-round form's and qp.solve's to 1e-10, SOLVED."""
     for seed in range(3):
-        rng = np.random.default_rng(seed)
-        B = rng.normal(size=(8, 8))
-        A = np.vstack([np.eye(8), rng.normal(size=(4, 8))])
-        lim = np.r_[np.full(8, 0.5), np.full(4, 10.0)]
-        Q = qp.QP(*(jnp.asarray(v) for v in (B @ B.T / 8 + 0.5 * np.eye(8),
-                                               2.0 * rng.normal(size=8), A, -lim, lim)))
+        Q = _box_qp(np.random.default_rng(seed))
         s1, s6 = (qp.ADMMSettings(iters=2, polish_rounds=r) for r in (1, 6))
         assert int(qp_kernel.solve(Q, s1, impl="xla").status) != qp.SOLVED
         a = qp_kernel.solve(Q, s6, impl="xla")
