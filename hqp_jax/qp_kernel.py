@@ -369,9 +369,14 @@ def _polish(Ps, qs, As, ls, us, eq, eye, pad2, cand, out, res, unscale, residual
             zm = jnp.maximum(b_max, _norm(act * oz))
             small = ((k > 0) & (_norm(act * (oz - zo)) <= tol * zm)
                      & (_norm(yn - py) <= tol * jnp.maximum(_norm(yn), prho * zm)))
-            dx = xn - px
-            scale = tol * jnp.maximum(jnp.maximum(qs_max, _norm(t)), _norm(_mv(Ps, xn)))
-            conv = small & (_norm(_mv(Ps, dx)) <= scale) & (delta * _norm(dx) <= scale)
+            def stationary():
+                dx = xn - px
+                scale = tol * jnp.maximum(jnp.maximum(qs_max, _norm(t)), _norm(_mv(Ps, xn)))
+                return (_norm(_mv(Ps, dx)) <= scale) & (delta * _norm(dx) <= scale)
+
+            # the two P~ products only once the cheap tests pass, as admm.cc (the false
+            # branch yields ``small``, a carried value: no constant out of a Pallas branch)
+            conv = lax.cond(small, stationary, lambda: small)
             return k + 1, conv, xn, yn, oz
 
         v = (jnp.zeros((), jnp.int32), false, px, py, jnp.zeros_like(py))
@@ -453,13 +458,14 @@ def _pad_problem(qp: qpmod.QP, warm: qpmod.QPState | None):
     return args, n, m, dtype
 
 
-def _solve_fwd_only(settings: qpmod.ADMMSettings, impl: str, num_warps: int, early_stop: bool,
-                    qp: qpmod.QP, warm: qpmod.QPState | None) -> qpmod.QPSolution:
+def _run(settings: qpmod.ADMMSettings, impl: str, num_warps: int, early_stop: bool,
+         qp: qpmod.QP, warm: qpmod.QPState | None) -> tuple[qpmod.QPSolution, jax.Array]:
+    """The kernel (or its plain-JAX body) on one QP: the solution and the polish rounds run."""
     args, n, m, dtype = _pad_problem(qp, warm)
     N, M = args[1].shape[0], args[3].shape[0]
     body = functools.partial(_solve_padded, n=n, m=m, s=settings, early_stop=early_stop)
     if impl == "xla":
-        x, z, y, prim, dual, status, polished, _ = body(*args)
+        x, z, y, prim, dual, status, polished, rounds = body(*args)
     else:
         from jax.experimental import pallas as pl
 
@@ -478,9 +484,14 @@ def _solve_fwd_only(settings: qpmod.ADMMSettings, impl: str, num_warps: int, ear
         call = pl.pallas_call(kernel, out_shape=(vec(N), vec(M), vec(M), vec(_INFO)),
                               interpret=impl == "interpret", **params)
         x, z, y, info = call(*args)
-        prim, dual, status, polished = info[0], info[1], info[2], info[3]
-    return qpmod.QPSolution(x[:n], z[:m], y[:m], prim, dual, status.astype(jnp.int32),
-                            polished > 0.5)
+        prim, dual, status, polished, rounds = info[0], info[1], info[2], info[3], info[4]
+    sol = qpmod.QPSolution(x[:n], z[:m], y[:m], prim, dual, status.astype(jnp.int32),
+                           polished > 0.5)
+    return sol, jnp.asarray(rounds).astype(jnp.int32)
+
+
+def _solve_fwd_only(settings, impl, num_warps, early_stop, qp, warm) -> qpmod.QPSolution:
+    return _run(settings, impl, num_warps, early_stop, qp, warm)[0]
 
 
 def _fwd(settings, impl, num_warps, early_stop, qp, warm):
@@ -525,3 +536,13 @@ def solve(qp: qpmod.QP, settings: qpmod.ADMMSettings = _DEFAULT,
     if not isinstance(early_stop, bool):
         raise ValueError(f"early_stop must be a bool, got {early_stop!r}")
     return _solve(settings, impl, num_warps, early_stop, qp, warm)
+
+
+def polish_rounds_run(qp: qpmod.QP, settings: qpmod.ADMMSettings = _DEFAULT,
+                      warm: qpmod.QPState | None = None, impl: str = "auto",
+                      num_warps: int = _NUM_WARPS, early_stop: bool = True) -> jax.Array:
+    """The polish rounds :func:`solve` runs on ``qp`` with the same arguments: () int32 in
+    ``[0, settings.polish_rounds]`` (0 when the polish is off or the input is not finite).
+    A diagnostic of the early stop (``vmap`` for batches; not differentiable)."""
+    impl = resolve(impl)
+    return _run(settings, impl, num_warps, early_stop, qp, warm)[1]

@@ -382,6 +382,21 @@ def solve_any(qp, settings, warm=None):
     return qpmod.solve(qp, settings, warm)
 
 
+def polish_rounds_histogram(qps: list, settings: Kernel) -> dict:
+    """``{rounds: count}`` of :func:`hqp_jax.qp_kernel.polish_rounds_run` over ``qps`` (one
+    vmapped call on their device, the solve's own settings)."""
+    import jax
+    import jax.numpy as jnp
+
+    from hqp_jax import qp_kernel
+
+    batch = jax.tree.map(lambda *v: jnp.stack(v), *qps)
+    rounds = jax.jit(jax.vmap(lambda q: qp_kernel.polish_rounds_run(
+        q, settings.admm, num_warps=settings.num_warps, early_stop=settings.early_stop)))(batch)
+    k, c = np.unique(np.asarray(rounds), return_counts=True)
+    return {str(int(a)): int(b) for a, b in zip(k, c, strict=True)}
+
+
 def _blocking(fn, *args):
     import jax
 
@@ -467,6 +482,8 @@ def latency(kinds: dict, settings, dtype, dev, n_solves: int, refs, warmup: int 
         )
         row["within_1e-6"] = share_within(errs, 1e-6)
         row["within_1e-9"] = share_within(errs, 1e-9)
+        if isinstance(settings, Kernel):  # the polish rounds each QP ran (early-stop diagnostic)
+            row["polish_rounds_run"] = polish_rounds_histogram(qps, settings)
         names, counts = np.unique([p["_ref"] for p in probs], return_counts=True)
         row["reference"] = {str(k): int(v) for k, v in zip(names, counts, strict=True)}
         for name in refs:
@@ -653,6 +670,8 @@ def print_report(out: dict) -> None:
             line += f" {_fmt(t['median_us']):>7s}/{_fmt(t['p99_us'], '.0f'):>7s}" if t else " -"
         line += (f" {100 * r['within_1e-6']:>6.1f}% {r['median_rel_err']:>8.1e} "
                  f"{100 * r['solved_frac']:>5.0f}%")
+        if r.get("polish_rounds_run"):
+            line += "  rounds " + " ".join(f"{k}:{v}" for k, v in r["polish_rounds_run"].items())
         print(line)
     if out.get("sweep"):
         print("\nADMM iterations needed (smallest budget of "

@@ -82,6 +82,11 @@ def test_interpret_kernel_equals_its_body():
         np.testing.assert_allclose(np.asarray(a.x), np.asarray(b.x), rtol=0, atol=1e-8)
         np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
         assert np.all(np.asarray(a.status) == qp.SOLVED)
+        # the rounds the kernel reports (its packed info vector) are its body's
+        ra, rb = (jax.jit(jax.vmap(lambda Q, i=i: qp_kernel.polish_rounds_run(Q, s, impl=i)))(Q)
+                  for i in ("interpret", "xla"))
+        np.testing.assert_array_equal(np.asarray(ra), np.asarray(rb))
+        assert np.all((np.asarray(ra) >= 1) & (np.asarray(ra) <= s.polish_rounds))
         xr = reference.solve_reference(*(p[k] for k in FIELDS), solver="daqp")[0]
         assert np.max(np.abs(np.asarray(a.x[0]) - xr)) <= 1e-6 * max(1.0, np.max(np.abs(xr)))
 
@@ -98,8 +103,7 @@ def _box_qp(rng):
 
 def _rounds(Q, s, early_stop=True):
     """The polish rounds the kernel's body ran on one QP (its diagnostic output)."""
-    args, n, m, _ = qp_kernel._pad_problem(Q, None)
-    return int(qp_kernel._solve_padded(*args, n=n, m=m, s=s, early_stop=early_stop)[-1])
+    return int(qp_kernel.polish_rounds_run(Q, s, impl="xla", early_stop=early_stop))
 
 
 @pytest.mark.timeout(200)
