@@ -14,14 +14,22 @@ Measured (one H200, float32, 2026-12-15): 8.95 × 10⁶ cascade-level QPs/s (15 
 4 warps 2.7 × 10⁶); the corpus's 27 × 54 level QPs (padded to 32 × 64) 1.83 × 10⁶ /s. The
 polish is most of it: with ``polish_rounds=1`` 1.89 × 10⁷ cascade-level QPs/s in one H100 run
 (each round is a serial chain of masked reductions: Gram product, Cholesky, substitutions).
-Those figures are of the fixed-round polish (``early_stop=False``). Since 2026-12-20 the
-default polish stops per QP as :mod:`hqp_jax.native`'s does (below): on the cascade's rHQP
-level QPs (float32 and float64, 12 states) it runs one round of the three, so it should come
-near the one-round figure at the three rounds' accuracy — not yet measured on a GPU.
+Those figures are of the fixed-round polish, the default (``early_stop=False``). The polish
+can also stop per QP as :mod:`hqp_jax.native`'s does (``early_stop=True``, below; on the
+cascade's rHQP level QPs, float32 and float64, 12 states, it runs one round of the three),
+but **only off a GPU**: its Triton module passes MLIR's verifier, yet on an H200 (jax 0.11.2,
+2026-12-20) Triton's compiler aborted the process on it ("LLVM Fatal Error while compiling
+Triton kernel: Invalid out-dim size 0 for out-dim 'dim1'"; that module also gated the
+refinement's two P~ tests by a ``cond``, since reverted: the form here has not been compiled
+on a GPU), so :func:`solve` refuses ``early_stop=True`` with ``impl="pallas"`` (a
+``ValueError``, not a crash). Which construct Triton rejects (the rounds' ``while`` / ``cond``
+with the factor in the carry, the refinement's ``while``, or the gate) is not known yet;
+``scripts/probe_early_stop.py`` compiles it in a child process to find out.
 
 Differences from :func:`hqp_jax.qp.solve` (round-off only):
 
-* the polish stops early (``early_stop=True``, the default; :func:`_polish`): a round whose
+* with ``early_stop=True`` (``"xla"`` / ``"interpret"`` only; :func:`_polish`) the polish
+  stops early: a round whose
   active set is the last round's reuses its factor, the refinement stops at its fixed point
   (16 ε relative), and the rounds stop once an accepted round's active set comes back with
   its refinement converged. One program per QP, so each QP stops on its own; ``"xla"`` under
@@ -180,7 +188,7 @@ def _cho_solve(L, b, n):
 
 
 def _solve_padded(P, q, A, l, u, x0, z0, y0, *, n: int, m: int, s: qpmod.ADMMSettings,
-                  early_stop: bool = True):
+                  early_stop: bool = False):
     """The whole solve of one padded QP (N, M as above); returns padded ``x, z, y`` and
     ``(prim, dual, status, polished, rounds)`` as scalars of the data's dtype (``rounds``: the
     polish rounds run, a diagnostic)."""
@@ -369,14 +377,9 @@ def _polish(Ps, qs, As, ls, us, eq, eye, pad2, cand, out, res, unscale, residual
             zm = jnp.maximum(b_max, _norm(act * oz))
             small = ((k > 0) & (_norm(act * (oz - zo)) <= tol * zm)
                      & (_norm(yn - py) <= tol * jnp.maximum(_norm(yn), prho * zm)))
-            def stationary():
-                dx = xn - px
-                scale = tol * jnp.maximum(jnp.maximum(qs_max, _norm(t)), _norm(_mv(Ps, xn)))
-                return (_norm(_mv(Ps, dx)) <= scale) & (delta * _norm(dx) <= scale)
-
-            # the two P~ products only once the cheap tests pass, as admm.cc (the false
-            # branch yields ``small``, a carried value: no constant out of a Pallas branch)
-            conv = lax.cond(small, stationary, lambda: small)
+            dx = xn - px
+            scale = tol * jnp.maximum(jnp.maximum(qs_max, _norm(t)), _norm(_mv(Ps, xn)))
+            conv = small & (_norm(_mv(Ps, dx)) <= scale) & (delta * _norm(dx) <= scale)
             return k + 1, conv, xn, yn, oz
 
         v = (jnp.zeros((), jnp.int32), false, px, py, jnp.zeros_like(py))
@@ -512,7 +515,7 @@ _DEFAULT = qpmod.ADMMSettings()
 
 def solve(qp: qpmod.QP, settings: qpmod.ADMMSettings = _DEFAULT,
           warm: qpmod.QPState | None = None, impl: str = "auto",
-          num_warps: int = _NUM_WARPS, early_stop: bool = True) -> qpmod.QPSolution:
+          num_warps: int = _NUM_WARPS, early_stop: bool = False) -> qpmod.QPSolution:
     """:func:`hqp_jax.qp.solve` as one fused kernel (same arguments, same result record).
 
     Args:
@@ -522,27 +525,39 @@ def solve(qp: qpmod.QP, settings: qpmod.ADMMSettings = _DEFAULT,
         warm: optional :class:`~hqp_jax.qp.QPState` warm start.
         impl: static, ``"auto"`` | ``"pallas"`` | ``"interpret"`` | ``"xla"`` (module docstring).
         num_warps: static, Triton warps per program (``"pallas"`` only).
-        early_stop: static, the polish's per-QP early stops (:func:`_polish`; the two differ
-            by round-off). ``False``: the fixed rounds of ``qp.solve``, the form measured on
-            GPUs before 2026-12-20 (the early-stop form's Triton module passes MLIR's verifier
-            on the CPU but has not yet been compiled on a GPU).
+        early_stop: static. ``False`` (default): the fixed rounds of ``qp.solve``, the form
+            compiled and measured on H100 and H200. ``True``: the polish's per-QP early stops
+            (:func:`_polish`; the two differ by round-off), ``"xla"`` and ``"interpret"`` only
+            (with ``"pallas"`` a ``ValueError``: Triton's compiler aborted on it, module
+            docstring).
 
     Returns:
         :class:`~hqp_jax.qp.QPSolution`, unscaled, OSQP's infinity-norm residuals.
     """
+    impl = _check(impl, num_warps, early_stop)
+    return _solve(settings, impl, num_warps, early_stop, qp, warm)
+
+
+def _check(impl, num_warps, early_stop) -> str:
     impl = resolve(impl)
     if not (isinstance(num_warps, int) and num_warps >= 1):
         raise ValueError(f"num_warps must be a positive int, got {num_warps!r}")
     if not isinstance(early_stop, bool):
         raise ValueError(f"early_stop must be a bool, got {early_stop!r}")
-    return _solve(settings, impl, num_warps, early_stop, qp, warm)
+    if early_stop and impl == "pallas":
+        raise ValueError(
+            "early_stop=True is not available with impl='pallas': Triton's compiler aborted the "
+            "process on an early-stop module on an H200 (jax 0.11.2, 2026-12-20: 'Invalid "
+            "out-dim size 0 for out-dim dim1'); use early_stop=False (the default) on a GPU, or "
+            "scripts/probe_early_stop.py to test it")
+    return impl
 
 
 def polish_rounds_run(qp: qpmod.QP, settings: qpmod.ADMMSettings = _DEFAULT,
                       warm: qpmod.QPState | None = None, impl: str = "auto",
-                      num_warps: int = _NUM_WARPS, early_stop: bool = True) -> jax.Array:
+                      num_warps: int = _NUM_WARPS, early_stop: bool = False) -> jax.Array:
     """The polish rounds :func:`solve` runs on ``qp`` with the same arguments: () int32 in
     ``[0, settings.polish_rounds]`` (0 when the polish is off or the input is not finite).
     A diagnostic of the early stop (``vmap`` for batches; not differentiable)."""
-    impl = resolve(impl)
+    impl = _check(impl, num_warps, early_stop)
     return _run(settings, impl, num_warps, early_stop, qp, warm)[1]

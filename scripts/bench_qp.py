@@ -99,8 +99,9 @@ def parse_args(argv=None):
                         "its plain-JAX form elsewhere) or hqp_jax.ipm (interior point)")
     p.add_argument("--num-warps", type=int, default=1,
                    help="Triton warps per QP of --solver kernel")
-    p.add_argument("--no-early-stop", action="store_true",
-                   help="--solver kernel with the polish's fixed rounds (early_stop=False)")
+    p.add_argument("--early-stop", action="store_true",
+                   help="--solver kernel with the polish's per-QP early stops (early_stop=True; "
+                        "CPU only: refused with the Pallas kernel, hqp_jax.qp_kernel)")
     p.add_argument("--ipm-iters", type=int, default=50, help="IPMSettings.iters")
     p.add_argument("--ipm-no-polish", action="store_true",
                    help="IPMSettings.polish = False (default: the active-set polish on)")
@@ -363,7 +364,7 @@ class Kernel:
 
     admm: object
     num_warps: int = 1
-    early_stop: bool = True
+    early_stop: bool = False
 
 
 def solve_any(qp, settings, warm=None):
@@ -639,7 +640,7 @@ def print_report(out: dict) -> None:
     else:
         name = {"native": "ADMM (hqp_jax.native C++ kernel)",
                 "kernel": "ADMM (hqp_jax.qp_kernel Pallas kernel, early_stop="
-                          f"{out['config'].get('early_stop', True)})"}.get(
+                          f"{out['config'].get('early_stop', False)})"}.get(
                     out["config"].get("solver"), "ADMM")
         print(f"settings: {name}, iters={s['iters']} rho={s['rho']} ruiz={s['ruiz_iters']} "
               f"polish={s['polish']} rounds={s['polish_rounds']} "
@@ -735,7 +736,7 @@ def main(argv=None) -> int:
                   "--solver native (same iterations)", flush=True)
             a.skip_sweep = True
     if a.solver == "kernel":
-        settings = Kernel(settings, a.num_warps, not a.no_early_stop)
+        settings = Kernel(settings, a.num_warps, a.early_stop)
         if not a.skip_sweep:
             print("[bench_qp] the iteration sweep runs hqp_jax.qp's iterate: skipped for "
                   "--solver kernel (same iterations)", flush=True)
@@ -762,7 +763,7 @@ def main(argv=None) -> int:
         config=dict(
             argv=sys.argv[1:] if argv is None else list(argv), source=a.source,
             dtype=a.dtype, device=a.device, solver=a.solver, num_warps=a.num_warps,
-            early_stop=not a.no_early_stop,
+            early_stop=a.early_stop,
             n_solves=a.n_solves,
             sweep=a.sweep,
             batches=a.batches, chunk=a.chunk, refs=a.refs, quick=a.quick,

@@ -14,8 +14,9 @@
 #          kkt="fused" and physics in the same run, then the default, issue #6),
 #        kernels_baseline (kernels' baselines: qp.solve's ADMM on the same QPs, and
 #          bench_gpu --solver admm, which takes qp_kernel on a GPU),
-#        early_stop (qp_kernel's per-QP early-stopping polish against its fixed rounds on the same
-#          QPs in the same call, profile_step's kernel timings, and the rollout with qp_kernel levels).
+#        probe (does qp_kernel's early-stop polish compile on this GPU now, and how fast is it
+#          next to the fixed rounds; each form in its own child process: its first compile, on an
+#          H200 2026-12-20, aborted the process).
 # Every step runs under its own `timeout` so that one slow step still leaves the others' JSON.
 # The GPU machine has no MuJoCo: see ../shared/gpu/README.md (wheels carried in .whl/). bench_qp's
 # references are daqp, else proxsuite, which it lacks too: `pip download --no-deps
@@ -80,18 +81,8 @@ case "$PHASE" in
         --batches 1,4096,65536 --json "$OUT/bench_qp_gpu_admm.json"
     fi
     ;;
-  early_stop)
-    qp_f32=(python3 scripts/bench_qp.py --device gpu --dtype float32 --skip-sweep --source both
-      --cascade-states 12 --formulations rhqp --kinds rhqp_level1 --n-problems 60 --refs ''
-      --n-solves 2000 --chunk 262144 --batch-kinds cascade_rhqp_level1,rhqp_level1 --solver kernel
-      --batches 4096,16384,65536,262144)
-    step 150 bench_qp_kernel_stop "${qp_f32[@]}" --json "$OUT/bench_qp_gpu_kernel_stop.json"
-    step 120 bench_qp_kernel_fixed "${qp_f32[@]}" --no-early-stop \
-      --json "$OUT/bench_qp_gpu_kernel_fixed.json"
-    step 150 profile python3 scripts/profile_step.py --batch 16384 --repeats 5 \
-      --variants ipm-compact,ipm-compact-fused --json "$OUT/profile.json"
-    step 110 bench_gpu_admm python3 scripts/bench_gpu.py --steps 100 --repeats 2 --batches 16384 \
-      --skip-physics --solver admm --json "$OUT/bench_gpu_admm.json"
+  probe)
+    step 300 probe python3 scripts/probe_early_stop.py --batch 262144 --json "$OUT/probe.json"
     ;;
   kernels | kernels_baseline)
     # float32, 60 corpus QPs + 12 cascade states; one QP solver each, the same problems

@@ -265,16 +265,13 @@ def main(argv=None) -> int:
                    jax.vmap(lambda pr, s=s: ipm.solve(pr, s).x), problem)
         timeit("admm level QP (default)",
                jax.vmap(lambda pr: qpmod.solve(pr, qpmod.ADMMSettings()).x), problem)
-        # The same ADMM as one kernel (hqp_jax.qp_kernel): its default 3 polish rounds with the
-        # per-QP early stops, the same 3 rounds fixed, and 1 fixed round (the rounds were most
-        # of its time on a GPU).
-        for rounds, stop in ((3, True), (3, False), (1, False)):
+        # The same ADMM as one kernel (hqp_jax.qp_kernel): its default 3 polish rounds and 1
+        # round (the rounds were most of its time on a GPU; its early-stop form is CPU-only).
+        for rounds in (3, 1):
             s = qpmod.ADMMSettings(polish_rounds=rounds)
-            name = (f"admm level QP (qp_kernel, {rounds} polish rounds"
-                    f"{', early stop' if stop else ''})")
+            name = f"admm level QP (qp_kernel, {rounds} polish rounds)"
             try:
-                timeit(name, jax.vmap(lambda pr, s=s, stop=stop: qp_kernel.solve(
-                    pr, s, early_stop=stop).x), problem)
+                timeit(name, jax.vmap(lambda pr, s=s: qp_kernel.solve(pr, s).x), problem)
             except Exception as e:  # noqa: BLE001
                 failed(name, e)
 

@@ -10,6 +10,8 @@ stated at each assertion.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -82,9 +84,9 @@ def test_interpret_kernel_equals_its_body():
         np.testing.assert_allclose(np.asarray(a.x), np.asarray(b.x), rtol=0, atol=1e-8)
         np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
         assert np.all(np.asarray(a.status) == qp.SOLVED)
-        # the rounds the kernel reports (its packed info vector) are its body's
-        ra, rb = (jax.jit(jax.vmap(lambda Q, i=i: qp_kernel.polish_rounds_run(Q, s, impl=i)))(Q)
-                  for i in ("interpret", "xla"))
+        # the rounds the kernel reports (its packed info vector) are its body's (early stop)
+        ra, rb = (jax.jit(jax.vmap(lambda Q, i=i: qp_kernel.polish_rounds_run(
+            Q, s, impl=i, early_stop=True)))(Q) for i in ("interpret", "xla"))
         np.testing.assert_array_equal(np.asarray(ra), np.asarray(rb))
         assert np.all((np.asarray(ra) >= 1) & (np.asarray(ra) <= s.polish_rounds))
         xr = reference.solve_reference(*(p[k] for k in FIELDS), solver="daqp")[0]
@@ -122,7 +124,7 @@ def test_polish_stops_early_as_native_does():
     rng = np.random.default_rng(0)
     for _ in range(3):
         Q = _box_qp(rng)
-        a, b = qp_kernel.solve(Q, s, impl="xla"), qp_kernel.solve(Q, s20, impl="xla")
+        a, b = (qp_kernel.solve(Q, v, impl="xla", early_stop=True) for v in (s, s20))
         assert int(a.status) == qp.SOLVED and _rounds(Q, s) == _rounds(Q, s20) == 1
         assert np.sum(np.abs(np.asarray(a.x)) >= 0.5 - 1e-9) >= 3  # bounds are active
         np.testing.assert_array_equal(np.asarray(a.x), np.asarray(b.x))
@@ -132,7 +134,7 @@ def test_polish_stops_early_as_native_does():
         assert _rounds(Q, s, early_stop=False) == 3 and int(fixed.status) == qp.SOLVED
         np.testing.assert_allclose(np.asarray(a.x), np.asarray(fixed.x), rtol=0, atol=1e-10)
     assert _rounds(_qp(small_problem(0)), s) == 3
-    assert_refines_slow_direction(jax.jit(qp_kernel.solve))
+    assert_refines_slow_direction(jax.jit(functools.partial(qp_kernel.solve, early_stop=True)))
 
 
 @pytest.mark.timeout(200)
@@ -145,7 +147,7 @@ def test_polish_early_stop_refactors_a_changed_active_set():
         Q = _box_qp(np.random.default_rng(seed))
         s1, s6 = (qp.ADMMSettings(iters=2, polish_rounds=r) for r in (1, 6))
         assert int(qp_kernel.solve(Q, s1, impl="xla").status) != qp.SOLVED
-        a = qp_kernel.solve(Q, s6, impl="xla")
+        a = qp_kernel.solve(Q, s6, impl="xla", early_stop=True)
         fixed = qp_kernel.solve(Q, s6, impl="xla", early_stop=False)
         assert int(a.status) == int(fixed.status) == qp.SOLVED
         assert 2 <= _rounds(Q, s6) <= 5
@@ -198,12 +200,15 @@ def test_non_finite_input_gradients_and_errors():
         qp_kernel.solve(Q, num_warps=0)
     with pytest.raises(ValueError, match="early_stop"):
         qp_kernel.solve(Q, early_stop=1)
+    # the early-stop form aborted Triton's compiler on an H200: refused on the GPU path
+    for fn in (qp_kernel.solve, qp_kernel.polish_rounds_run):
+        with pytest.raises(ValueError, match="early_stop=True is not available"):
+            fn(Q, impl="pallas", early_stop=True)
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize("dtype,early_stop", [(jnp.float32, True), (jnp.float32, False),
-                                              (jnp.float64, True)])
-def test_lowers_to_one_triton_kernel_for_cuda(dtype, early_stop):
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_lowers_to_one_triton_kernel_for_cuda(dtype):
     """The batched solve lowers for a CUDA GPU (cross-platform lowering on this CPU: Pallas's
     Triton lowering runs, the Triton compile itself needs a GPU) to exactly one Triton kernel
     call: no per-iteration XLA ops remain outside it, and MLIR's verifier accepts the Triton
@@ -211,11 +216,35 @@ def test_lowers_to_one_triton_kernel_for_cuda(dtype, early_stop):
     B, n, m = 4, 15, 30
     z = lambda *s: jnp.zeros(s, dtype)  # noqa: E731
     Q = qp.QP(z(B, n, n), z(B, n), z(B, m, n), z(B, m), z(B, m))
-    fn = jax.jit(jax.vmap(lambda Q: qp_kernel.solve(Q, impl="pallas", early_stop=early_stop)))
+    fn = jax.jit(jax.vmap(lambda Q: qp_kernel.solve(Q, impl="pallas")))
     with verified() as errors, jax.enable_x64(dtype == jnp.float64):  # float32: as on a GPU
         text = fn.trace(Q).lower(lowering_platforms=("cuda",)).as_text()
     assert errors.lowered == 1 and errors == []
     assert text.count("__gpu$xla.gpu.triton") == 1
     # the iterations are inside the kernel (its Triton module, serialized in the text, has
-    # the polish's while loops: scf.while, not stablehlo.while)
+    # the ADMM's and the polish's loops as scf loops, not stablehlo.while)
     assert "stablehlo.while" not in text
+
+
+@pytest.mark.timeout(180)
+def test_probe_early_stop_script_runs(tmp_path):
+    """scripts/probe_early_stop.py (the GPU probe of the early-stop form, one child process per
+    form so that a compiler abort is reported) runs end to end on the CPU with impl="xla": both
+    forms report a throughput, rounds within the budget (the fixed form all 3), and x equal to
+    the plain-JAX body's on the first 64 QPs to 1e-5 (float32)."""
+    import json
+    import pathlib
+    import subprocess
+    import sys
+
+    script = pathlib.Path(__file__).resolve().parents[1] / "scripts" / "probe_early_stop.py"
+    out = tmp_path / "probe.json"
+    subprocess.run([sys.executable, str(script), "--batch", "128", "--impl", "xla", "--json",
+                    str(out)], check=True, timeout=170)
+    rec = json.loads(out.read_text())
+    for form in ("fixed", "stop"):
+        r = rec[form]
+        assert r["early_stop"] == (form == "stop") and r["qps_per_s"] > 0
+        assert sum(r["rounds"].values()) == 128 and r["max_dx_vs_xla"] <= 1e-5
+        assert all(1 <= int(k) <= 3 for k in r["rounds"])
+    assert rec["fixed"]["rounds"] == {"3": 128}
