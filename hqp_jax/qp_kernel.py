@@ -24,7 +24,8 @@ refinement's two P~ tests by a ``cond``, since reverted: the form here has not b
 on a GPU), so :func:`solve` refuses ``early_stop=True`` with ``impl="pallas"`` (a
 ``ValueError``, not a crash). Which construct Triton rejects (the rounds' ``while`` / ``cond``
 with the factor in the carry, the refinement's ``while``, or the gate) is not known yet;
-``scripts/probe_early_stop.py`` compiles it in a child process to find out.
+``scripts/probe_early_stop.py`` compiles it in a child process to find out, with its loops
+written as ``while_loop``s and as ``fori_loop``s skipped by a ``cond`` (``_LOOPS``).
 
 Differences from :func:`hqp_jax.qp.solve` (round-off only):
 
@@ -79,6 +80,10 @@ __all__ = ["IMPLS", "resolve", "solve"]
 IMPLS = ("auto", "pallas", "interpret", "xla")
 _NUM_WARPS = 1  # one warp per QP: a 32 × 16 block is 16 registers per thread
 _INFO = 16  # (prim, dual, status, polished, rounds) packed in one power-of-two vector
+# How the early stop's loops are written (read at trace time; ``scripts/probe_early_stop.py``
+# sets it): "while" = lax.while_loop (scf.while in Triton), "for" = a fixed-length fori_loop
+# whose body is skipped by a lax.cond once done (scf.for + scf.if). Same results.
+_LOOPS = "while"
 
 
 def resolve(impl: str) -> str:
@@ -383,8 +388,7 @@ def _polish(Ps, qs, As, ls, us, eq, eye, pad2, cand, out, res, unscale, residual
             return k + 1, conv, xn, yn, oz
 
         v = (jnp.zeros((), jnp.int32), false, px, py, jnp.zeros_like(py))
-        _, conv, px, py, _ = lax.while_loop(
-            lambda v: (v[0] < s.polish_iters) & ~v[1], step, v)
+        _, conv, px, py, _ = _until(s.polish_iters, lambda v: v[0], lambda v: v[1], step, v)
         return px, py, conv
 
     def active_set(r: _Round):
@@ -428,12 +432,20 @@ def _polish(Ps, qs, As, ls, us, eq, eye, pad2, cand, out, res, unscale, residual
                jnp.where(eye, one, zero), jnp.zeros_like(qs), jnp.zeros_like(ls),
                jnp.zeros_like(ls), false, false, cand, out, res, false)
     if early_stop:
-        r = lax.while_loop(lambda r: (r.k < s.polish_rounds) & ~r.done, one_round, r)
+        r = _until(s.polish_rounds, lambda r: r.k, lambda r: r.done, one_round, r)
     else:
         for _ in range(s.polish_rounds):
             lower, upper = active_set(r)
             r = run(r, lower, upper, factor(lower, upper))
     return (*r.out, *r.res, r.polished, r.k)
+
+def _until(n: int, count, done, body, init):
+    """Up to ``n`` applications of ``body`` to ``init``, none once ``done(carry)``;
+    ``count(carry)``: the applications so far (``body`` advances it). Written per ``_LOOPS``."""
+    if _LOOPS == "for":
+        return lax.fori_loop(0, n, lambda _, v: lax.cond(done(v), lambda v: v, body, v), init)
+    return lax.while_loop(lambda v: (count(v) < n) & ~done(v), body, init)
+
 
 def _pack(prim, dual, status, polished, rounds, dtype):
     i = lax.broadcasted_iota(jnp.int32, (_INFO,), 0)

@@ -6,8 +6,10 @@ aborted the whole process on a variant of its module on an H200 (jax 0.11.2, 202
 Fatal Error while compiling Triton kernel: Invalid out-dim size 0 for out-dim 'dim1'"). This
 probe compiles the kernel through the private entry (``qp_kernel._solve``, which skips that
 check) **in a child process per form**, so an abort is reported instead of ending the run:
-the fixed-round form (the default, known to compile) and the early-stop form, on the same
-``--batch`` box-constrained 15 × 30 QPs (the cascade's rHQP level shape), float32. Per form:
+the fixed-round form (the default, known to compile) and the early-stop form with its loops
+written two ways (``qp_kernel._LOOPS``: ``while`` = scf.while, ``for`` = scf.for + scf.if), on
+the same ``--batch`` box-constrained 15 × 30 QPs (the cascade's rHQP level shape), float32.
+Per form:
 compile s, median of 5 timed calls, QPs/s, SOLVED fraction, the polish rounds run, and the
 largest |x - x_xla| against the kernel's plain-JAX body on the first 64 QPs.
 
@@ -22,14 +24,17 @@ import subprocess
 import sys
 import time
 
+FORMS = {"fixed": (False, "while"), "stop": (True, "while"), "stop_for": (True, "for")}
 
-def child(early: bool, batch: int, impl: str) -> dict:
+
+def child(form: str, batch: int, impl: str) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     from hqp_jax import qp, qp_kernel
 
+    early, qp_kernel._LOOPS = FORMS[form]
     rng = np.random.default_rng(0)
     n, k = 15, 64  # 64 distinct QPs tiled to the batch
     X = rng.normal(size=(k, 12, n))
@@ -57,7 +62,8 @@ def child(early: bool, batch: int, impl: str) -> dict:
     head = jax.tree.map(lambda v: v[:k], Q)
     ref = run("xla")(head)[0]
     r, c = np.unique(np.asarray(rounds), return_counts=True)
-    return dict(early_stop=early, batch=batch, device=jax.devices()[0].device_kind,
+    return dict(early_stop=early, loops=qp_kernel._LOOPS, batch=batch,
+                device=jax.devices()[0].device_kind,
                 compile_s=compile_s, median_s=float(np.median(ts)),
                 qps_per_s=batch / float(np.median(ts)),
                 solved=float(np.mean(np.asarray(sol.status) == qp.SOLVED)),
@@ -72,13 +78,13 @@ def main(argv=None) -> int:
     p.add_argument("--impl", default="pallas", choices=("pallas", "interpret", "xla"),
                    help="qp_kernel impl under test (xla: a CPU smoke test of this script)")
     p.add_argument("--json")
-    p.add_argument("--child", choices=("fixed", "stop"), help=argparse.SUPPRESS)
+    p.add_argument("--child", choices=tuple(FORMS), help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.child:
-        print("RESULT " + json.dumps(child(a.child == "stop", a.batch, a.impl)), flush=True)
+        print("RESULT " + json.dumps(child(a.child, a.batch, a.impl)), flush=True)
         return 0
     out = {}
-    for form in ("fixed", "stop"):
+    for form in FORMS:
         try:
             r = subprocess.run([sys.executable, __file__, "--child", form, "--batch",
                                 str(a.batch), "--impl", a.impl], capture_output=True,

@@ -109,7 +109,8 @@ def _rounds(Q, s, early_stop=True):
 
 
 @pytest.mark.timeout(200)
-def test_polish_stops_early_as_native_does():
+@pytest.mark.parametrize("loops", ["while", "for"])
+def test_polish_stops_early_as_native_does(loops, monkeypatch):
     """The polish's rounds stop once an accepted round's active set comes back with its
     refinement converged (hqp_jax.native's rule; qp.solve runs its 3 rounds on to no effect).
     Box-constrained QPs with active bounds (the cascade's rHQP levels are box-like and stop
@@ -119,7 +120,8 @@ def test_polish_stops_early_as_native_does():
     16 ε test, so small_problem's rounds do not stop: all 3 run, as in qp.solve. The
     refinement's own stop is not fooled by a direction P sees only at 1e-14 (below δ = 1e-9)
     with a gradient on it, where each step moves x3 by ~g / δ: x as qp.solve's full refinement
-    to 1e-12 there."""
+    to 1e-12 there. Both ways of writing the stops' loops (qp_kernel._LOOPS)."""
+    monkeypatch.setattr(qp_kernel, "_LOOPS", loops)
     s, s20 = qp.ADMMSettings(), qp.ADMMSettings(polish_rounds=20)
     rng = np.random.default_rng(0)
     for _ in range(3):
@@ -138,11 +140,13 @@ def test_polish_stops_early_as_native_does():
 
 
 @pytest.mark.timeout(200)
-def test_polish_early_stop_refactors_a_changed_active_set():
+@pytest.mark.parametrize("loops", ["while", "for"])
+def test_polish_early_stop_refactors_a_changed_active_set(loops, monkeypatch):
     """After 2 ADMM iterations the first polish round reads a wrong active set off the iterate
     (one round: not SOLVED); the next rounds change it, so each must factor its own K_p (a
     stale factor gives another x), and they stop once it settles: 2–5 rounds of a budget of 6,
-    x equal to the fixed 6-round form's and qp.solve's to 1e-10, SOLVED."""
+    x equal to the fixed 6-round form's and qp.solve's to 1e-10, SOLVED (both loop forms)."""
+    monkeypatch.setattr(qp_kernel, "_LOOPS", loops)
     for seed in range(3):
         Q = _box_qp(np.random.default_rng(seed))
         s1, s6 = (qp.ADMMSettings(iters=2, polish_rounds=r) for r in (1, 6))
@@ -226,12 +230,34 @@ def test_lowers_to_one_triton_kernel_for_cuda(dtype):
     assert "stablehlo.while" not in text
 
 
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("loops", ["while", "for"])
+def test_early_stop_forms_lower_for_cuda(loops, monkeypatch):
+    """The early-stop form (refused by solve with impl="pallas"; scripts/probe_early_stop.py
+    compiles it on a GPU through qp_kernel._run) lowers to one Triton module that MLIR's
+    verifier accepts, in both loop forms: scf.while for "while", none for "for" (scf.for +
+    scf.if), so a GPU probe spends device time only on Triton's own compile."""
+    monkeypatch.setattr(qp_kernel, "_LOOPS", loops)
+    B, n, m = 4, 15, 30
+    z = lambda *s: jnp.zeros(s, jnp.float32)  # noqa: E731
+    Q = qp.QP(z(B, n, n), z(B, n), z(B, m, n), z(B, m), z(B, m))
+    fn = jax.jit(jax.vmap(lambda Q: qp_kernel._run(qp.ADMMSettings(), "pallas", 1, True, Q,
+                                                   None)[0].x))
+    with verified() as errors, jax.enable_x64(False):
+        fn.trace(Q).lower(lowering_platforms=("cuda",))
+    assert errors.lowered == 1 and errors == []
+    assert len(errors.modules) == 1
+    assert ("scf.while" in errors.modules[0]) == (loops == "while")
+    assert "scf.if" in errors.modules[0]
+
+
 @pytest.mark.timeout(180)
 def test_probe_early_stop_script_runs(tmp_path):
     """scripts/probe_early_stop.py (the GPU probe of the early-stop form, one child process per
-    form so that a compiler abort is reported) runs end to end on the CPU with impl="xla": both
-    forms report a throughput, rounds within the budget (the fixed form all 3), and x equal to
-    the plain-JAX body's on the first 64 QPs to 1e-5 (float32)."""
+    form so that a compiler abort is reported) runs end to end on the CPU with impl="xla": all
+    three forms report a throughput, rounds within the budget (the fixed form all 3, the two
+    early-stop loop forms the same), and x equal to the plain-JAX body's on the first 64 QPs
+    to 1e-5 (float32)."""
     import json
     import pathlib
     import subprocess
@@ -242,9 +268,11 @@ def test_probe_early_stop_script_runs(tmp_path):
     subprocess.run([sys.executable, str(script), "--batch", "128", "--impl", "xla", "--json",
                     str(out)], check=True, timeout=170)
     rec = json.loads(out.read_text())
-    for form in ("fixed", "stop"):
+    for form in ("fixed", "stop", "stop_for"):
         r = rec[form]
-        assert r["early_stop"] == (form == "stop") and r["qps_per_s"] > 0
+        assert r["early_stop"] == (form != "fixed") and r["qps_per_s"] > 0
         assert sum(r["rounds"].values()) == 128 and r["max_dx_vs_xla"] <= 1e-5
         assert all(1 <= int(k) <= 3 for k in r["rounds"])
     assert rec["fixed"]["rounds"] == {"3": 128}
+    assert rec["stop"]["rounds"] == rec["stop_for"]["rounds"]
+    assert (rec["stop"]["loops"], rec["stop_for"]["loops"]) == ("while", "for")

@@ -28,8 +28,9 @@ def verified():
     """Within the block, every Triton module that Pallas lowers is checked (module docstring).
 
     Yields a list of problems, one message per weak-scalar select and per module the verifier
-    rejects (empty: all good), with two attributes: ``lowered``, the number of modules lowered,
-    and ``kernels``, their kernel functions' source locations (``"kernel at FILE:LINE"``). Use
+    rejects (empty: all good), with three attributes: ``lowered``, the number of modules
+    lowered, ``kernels``, their kernel functions' source locations (``"kernel at FILE:LINE"``),
+    and ``modules``, their MLIR text. Use
     as ``with verified() as errors: <lower>`` and assert both ``errors == []`` and
     ``errors.lowered`` (a block that lowered no Triton module would otherwise pass vacuously).
     """
@@ -47,9 +48,10 @@ def verified():
     class Problems(list):
         lowered = 0
         kernels: list
+        modules: list
 
     errors = Problems()
-    errors.kernels = []
+    errors.kernels, errors.modules = [], []
 
     def select_rule(ctx, pred, *cases):
         for v, aval in zip(cases, ctx.avals_in[1:]):
@@ -63,6 +65,7 @@ def verified():
         errors.lowered += 1
         info = getattr(jaxpr, "debug_info", None)
         errors.kernels.append(str(getattr(info, "func_src_info", None)))
+        errors.modules.append(str(result.module))
         try:
             if result.module.operation.verify() is False:
                 errors.append("MLIR's verifier rejected a module")
