@@ -17,11 +17,12 @@ polish is most of it: with ``polish_rounds=1`` 1.89 × 10⁷ cascade-level QPs/s
 Those figures are of the fixed-round polish, the default (``early_stop=False``). The polish
 can also stop per QP as :mod:`hqp_jax.native`'s does (``early_stop=True``, below; on the
 cascade's rHQP level QPs, float32 and float64, 12 states, it runs one round of the three),
-but **only off a GPU**: its Triton module passes MLIR's verifier, yet on an H200 (jax 0.11.2,
-2026-12-20) Triton's compiler aborted the process on it ("LLVM Fatal Error while compiling
-Triton kernel: Invalid out-dim size 0 for out-dim 'dim1'"; that module also gated the
-refinement's two P~ tests by a ``cond``, since reverted: the form here has not been compiled
-on a GPU), so :func:`solve` refuses ``early_stop=True`` with ``impl="pallas"`` (a
+but **not in the Triton kernel** (``impl="pallas"``, which ``"auto"`` picks on a GPU): a
+variant of its module (commit 533c72e, which also gated the refinement's two P~ tests by a
+``cond``, since reverted) passes MLIR's verifier, yet on an H200 (jax 0.11.2, 2026-12-20)
+Triton's compiler aborted the process on it ("LLVM Fatal Error while compiling Triton kernel:
+Invalid out-dim size 0 for out-dim 'dim1'"); the form here has not been compiled on a GPU. So
+:func:`solve` refuses ``early_stop=True`` with ``impl="pallas"`` (a
 ``ValueError``, not a crash). Which construct Triton rejects (the rounds' ``while`` / ``cond``
 with the factor in the carry, the refinement's ``while``, or the gate) is not known yet;
 ``scripts/probe_early_stop.py`` compiles it in a child process to find out, with its loops
@@ -34,7 +35,8 @@ Differences from :func:`hqp_jax.qp.solve` (round-off only):
   active set is the last round's reuses its factor, the refinement stops at its fixed point
   (16 ε relative), and the rounds stop once an accepted round's active set comes back with
   its refinement converged. One program per QP, so each QP stops on its own; ``"xla"`` under
-  ``vmap`` runs to the batch's last. On the CPU (float64, ``bench_qp.py --solver kernel``, 40
+  ``vmap`` runs to the batch's last. On the CPU (float64, ``bench_qp.py --solver kernel
+  --early-stop``, 40
   cascade states, 500 corpus QPs) the fractions within 1e-6 of DAQP and SOLVED were those of
   ``qp.solve`` on every kind;
 * ``K⁻¹`` is an explicit inverse by Gauss–Jordan sweeps with diagonal pivoting
@@ -75,7 +77,7 @@ from jax import lax
 from hqp_jax import kkt
 from hqp_jax import qp as qpmod
 
-__all__ = ["IMPLS", "resolve", "solve"]
+__all__ = ["IMPLS", "polish_rounds_run", "resolve", "solve"]
 
 IMPLS = ("auto", "pallas", "interpret", "xla")
 _NUM_WARPS = 1  # one warp per QP: a 32 × 16 block is 16 registers per thread

@@ -101,7 +101,7 @@ def parse_args(argv=None):
                    help="Triton warps per QP of --solver kernel")
     p.add_argument("--early-stop", action="store_true",
                    help="--solver kernel with the polish's per-QP early stops (early_stop=True; "
-                        "CPU only: refused with the Pallas kernel, hqp_jax.qp_kernel)")
+                        "refused by the Pallas kernel, i.e. with --device gpu: hqp_jax.qp_kernel)")
     p.add_argument("--ipm-iters", type=int, default=50, help="IPMSettings.iters")
     p.add_argument("--ipm-no-polish", action="store_true",
                    help="IPMSettings.polish = False (default: the active-set polish on)")
@@ -483,7 +483,7 @@ def latency(kinds: dict, settings, dtype, dev, n_solves: int, refs, warmup: int 
         )
         row["within_1e-6"] = share_within(errs, 1e-6)
         row["within_1e-9"] = share_within(errs, 1e-9)
-        if isinstance(settings, Kernel):  # the polish rounds each QP ran (early-stop diagnostic)
+        if isinstance(settings, Kernel) and settings.early_stop:  # rounds run per QP (diagnostic)
             row["polish_rounds_run"] = polish_rounds_histogram(qps, settings)
         names, counts = np.unique([p["_ref"] for p in probs], return_counts=True)
         row["reference"] = {str(k): int(v) for k, v in zip(names, counts, strict=True)}
@@ -736,6 +736,10 @@ def main(argv=None) -> int:
                   "--solver native (same iterations)", flush=True)
             a.skip_sweep = True
     if a.solver == "kernel":
+        if a.early_stop and a.device != "cpu":
+            raise SystemExit("--early-stop is refused by qp_kernel's Triton kernel (it aborted "
+                             "Triton's compiler on an H200): use --device cpu, or "
+                             "scripts/probe_early_stop.py on a GPU")
         settings = Kernel(settings, a.num_warps, a.early_stop)
         if not a.skip_sweep:
             print("[bench_qp] the iteration sweep runs hqp_jax.qp's iterate: skipped for "

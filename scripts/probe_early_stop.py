@@ -4,7 +4,7 @@
 ``qp_kernel.solve(early_stop=True)`` is refused with ``impl="pallas"`` because Triton's compiler
 aborted the whole process on a variant of its module on an H200 (jax 0.11.2, 2026-12-20: "LLVM
 Fatal Error while compiling Triton kernel: Invalid out-dim size 0 for out-dim 'dim1'"). This
-probe compiles the kernel through the private entry (``qp_kernel._solve``, which skips that
+probe compiles the kernel through the private entry (``qp_kernel._run``, which skips that
 check) **in a child process per form**, so an abort is reported instead of ending the run:
 the fixed-round form (the default, known to compile) and the early-stop form with its loops
 written two ways (``qp_kernel._LOOPS``: ``while`` = scf.while, ``for`` = scf.for + scf.if), on
@@ -74,12 +74,14 @@ def child(form: str, batch: int, impl: str) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--batch", type=int, default=262144, help="QPs per call (a multiple of 64)")
-    p.add_argument("--timeout", type=float, default=120.0, help="seconds per form")
+    p.add_argument("--timeout", type=float, default=90.0, help="seconds per form")
     p.add_argument("--impl", default="pallas", choices=("pallas", "interpret", "xla"),
                    help="qp_kernel impl under test (xla: a CPU smoke test of this script)")
     p.add_argument("--json")
     p.add_argument("--child", choices=tuple(FORMS), help=argparse.SUPPRESS)
     a = p.parse_args(argv)
+    if a.batch < 64 or a.batch % 64:
+        p.error(f"--batch must be a positive multiple of 64, got {a.batch}")
     if a.child:
         print("RESULT " + json.dumps(child(a.child, a.batch, a.impl)), flush=True)
         return 0
@@ -89,18 +91,27 @@ def main(argv=None) -> int:
             r = subprocess.run([sys.executable, __file__, "--child", form, "--batch",
                                 str(a.batch), "--impl", a.impl], capture_output=True,
                                text=True, timeout=a.timeout)
-            lines = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")]
-            rec = json.loads(lines[-1][7:]) if lines else dict(
-                rc=r.returncode, error=[ln for ln in r.stderr.splitlines()
-                                        if "Error" in ln or "error" in ln][-3:])
-        except subprocess.TimeoutExpired:
-            rec = dict(error=f"timed out after {a.timeout} s")
-        out[form] = rec
-        print(form, json.dumps(rec), flush=True)
-    if a.json:
-        with open(a.json, "w") as f:
-            json.dump(out, f, indent=1)
+            stdout, stderr, rc = r.stdout, r.stderr, r.returncode
+        except subprocess.TimeoutExpired as e:
+            text = lambda v: v.decode(errors="replace") if isinstance(v, bytes) else v or ""  # noqa: E731
+            stdout, stderr, rc = text(e.stdout), text(e.stderr), f"timed out after {a.timeout} s"
+        out[form] = record(stdout, stderr, rc)
+        print(form, json.dumps(out[form]), flush=True)
+        if a.json:  # after every form: a later abort or timeout keeps the earlier ones
+            with open(a.json, "w") as f:
+                json.dump(out, f, indent=1)
     return 0
+
+
+def record(stdout: str, stderr: str, rc) -> dict:
+    """A child's result line, else what it left: its exit status, its error lines and the
+    tail of its stderr (an abort in Triton's compiler prints only there)."""
+    lines = [ln for ln in stdout.splitlines() if ln.startswith("RESULT ")]
+    if lines:
+        return json.loads(lines[-1][len("RESULT "):])
+    err = stderr.splitlines()
+    return dict(rc=rc, error=[ln for ln in err if "error" in ln.lower()][-3:],
+                stderr_tail=err[-20:])
 
 
 if __name__ == "__main__":

@@ -34,11 +34,12 @@ def _qp(p, dtype=jnp.float64):
 
 
 @pytest.mark.timeout(400)
-def test_matches_xla_admm_on_corpus():
-    """Same statuses as hqp_jax.qp.solve on 48 corpus QPs (feasible, infeasible, unbounded;
-    15–45 variables, 21–86 rows, each padded to 45 × 86 with qp_corpus.pad, which keeps its
-    solution: one compiled batch per solver; the kernel pads again, to 64 × 128) and on a
-    primal infeasible one; on the solved ones x as close to DAQP's exact solution as XLA's
+@pytest.mark.parametrize("early_stop", [False, True])
+def test_matches_xla_admm_on_corpus(early_stop):
+    """Both polish forms: same statuses as hqp_jax.qp.solve on 48 corpus QPs (feasible, infeasible,
+    unbounded; 15–45 variables, 21–86 rows, each padded to 45 × 86 with qp_corpus.pad, which
+    keeps its solution: one compiled batch per solver; the kernel pads again, to 64 × 128) and
+    on a primal infeasible one; on the solved ones x as close to DAQP's exact solution as XLA's
     (+1e-6 relative) where P is definite, P x and the objective within 1e-6 relative of XLA's
     where it is singular (non-unique minimizer)."""
     C = qp_corpus.make_corpus(48, seed=1, kinds=qp_corpus.FEASIBLE_KINDS
@@ -46,7 +47,7 @@ def test_matches_xla_admm_on_corpus():
     Q = padded_corpus_batch(C)
     s = qp.ADMMSettings()
     a = jax.jit(jax.vmap(lambda Q: qp.solve(Q, s)))(Q)
-    b = jax.jit(jax.vmap(lambda Q: qp_kernel.solve(Q, s, impl="xla")))(Q)
+    b = jax.jit(jax.vmap(lambda Q: qp_kernel.solve(Q, s, impl="xla", early_stop=early_stop)))(Q)
     n_solved = assert_same_solve(C, a, b)
     statuses = set(np.asarray(b.status).tolist())
     assert n_solved >= 12, n_solved  # the comparison above is not vacuous
@@ -54,7 +55,8 @@ def test_matches_xla_admm_on_corpus():
     # x1 >= 1 and x1 <= -1: primal infeasible, flagged as such by both
     bad = qp.QP(jnp.eye(2), jnp.array([1.0, -1.0]), jnp.array([[1.0, 0.0], [1.0, 0.0],
                 [0.0, 1.0]]), jnp.array([1.0, -jnp.inf, -1.0]), jnp.array([jnp.inf, -1.0, 1.0]))
-    assert int(qp_kernel.solve(bad).status) == int(qp.solve(bad).status) == qp.PRIMAL_INFEASIBLE
+    assert (int(qp_kernel.solve(bad, early_stop=early_stop).status) == int(qp.solve(bad).status)
+            == qp.PRIMAL_INFEASIBLE)
 
 
 @pytest.mark.timeout(300)
@@ -84,9 +86,14 @@ def test_interpret_kernel_equals_its_body():
         np.testing.assert_allclose(np.asarray(a.x), np.asarray(b.x), rtol=0, atol=1e-8)
         np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
         assert np.all(np.asarray(a.status) == qp.SOLVED)
-        # the rounds the kernel reports (its packed info vector) are its body's (early stop)
-        ra, rb = (jax.jit(jax.vmap(lambda Q, i=i: qp_kernel.polish_rounds_run(
-            Q, s, impl=i, early_stop=True)))(Q) for i in ("interpret", "xla"))
+        # the early-stop form too: x, status and the rounds the kernel reports (its packed
+        # info vector) are its body's
+        ea, ra = jax.jit(jax.vmap(lambda Q: qp_kernel._run(s, "interpret", 1, True, Q, None)))(Q)
+        eb = jax.jit(jax.vmap(lambda Q: qp_kernel.solve(Q, s, impl="xla", early_stop=True)))(Q)
+        rb = jax.jit(jax.vmap(lambda Q: qp_kernel.polish_rounds_run(
+            Q, s, impl="xla", early_stop=True)))(Q)
+        np.testing.assert_allclose(np.asarray(ea.x), np.asarray(eb.x), rtol=0, atol=1e-8)
+        np.testing.assert_array_equal(np.asarray(ea.status), np.asarray(eb.status))
         np.testing.assert_array_equal(np.asarray(ra), np.asarray(rb))
         assert np.all((np.asarray(ra) >= 1) & (np.asarray(ra) <= s.polish_rounds))
         xr = reference.solve_reference(*(p[k] for k in FIELDS), solver="daqp")[0]
@@ -231,19 +238,20 @@ def test_lowers_to_one_triton_kernel_for_cuda(dtype):
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize("loops", ["while", "for"])
-def test_early_stop_forms_lower_for_cuda(loops, monkeypatch):
+@pytest.mark.parametrize("loops,dtype", [("while", jnp.float32), ("for", jnp.float32),
+                                         ("while", jnp.float64)])
+def test_early_stop_forms_lower_for_cuda(loops, dtype, monkeypatch):
     """The early-stop form (refused by solve with impl="pallas"; scripts/probe_early_stop.py
     compiles it on a GPU through qp_kernel._run) lowers to one Triton module that MLIR's
     verifier accepts, in both loop forms: scf.while for "while", none for "for" (scf.for +
     scf.if), so a GPU probe spends device time only on Triton's own compile."""
     monkeypatch.setattr(qp_kernel, "_LOOPS", loops)
     B, n, m = 4, 15, 30
-    z = lambda *s: jnp.zeros(s, jnp.float32)  # noqa: E731
+    z = lambda *s: jnp.zeros(s, dtype)  # noqa: E731
     Q = qp.QP(z(B, n, n), z(B, n), z(B, m, n), z(B, m), z(B, m))
     fn = jax.jit(jax.vmap(lambda Q: qp_kernel._run(qp.ADMMSettings(), "pallas", 1, True, Q,
                                                    None)[0].x))
-    with verified() as errors, jax.enable_x64(False):
+    with verified() as errors, jax.enable_x64(dtype == jnp.float64):
         fn.trace(Q).lower(lowering_platforms=("cuda",))
     assert errors.lowered == 1 and errors == []
     assert len(errors.modules) == 1
