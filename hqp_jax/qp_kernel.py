@@ -22,23 +22,21 @@ variant of its module (commit 533c72e, which also gated the refinement's two P~ 
 ``cond``, since reverted) passes MLIR's verifier, yet on an H200 (jax 0.11.2, 2026-12-20)
 Triton's compiler aborted the process on it ("LLVM Fatal Error while compiling Triton kernel:
 Invalid out-dim size 0 for out-dim 'dim1'"); the form here has not been compiled on a GPU. So
-:func:`solve` refuses ``early_stop=True`` with ``impl="pallas"`` (a
-``ValueError``, not a crash). Which construct Triton rejects (the rounds' ``while`` / ``cond``
-with the factor in the carry, the refinement's ``while``, or the gate) is not known yet;
+:func:`solve` refuses ``early_stop=True`` with ``impl="pallas"`` (a ``ValueError``, not a
+crash). Which construct Triton rejects (the rounds' ``while`` / ``cond`` with the factor in the
+carry, the refinement's ``while``, or the gate) is not known yet;
 ``scripts/probe_early_stop.py`` compiles it in a child process to find out, with its loops
 written as ``while_loop``s and as ``fori_loop``s skipped by a ``cond`` (``_LOOPS``).
 
 Differences from :func:`hqp_jax.qp.solve` (round-off only):
 
 * with ``early_stop=True`` (``"xla"`` / ``"interpret"`` only; :func:`_polish`) the polish
-  stops early: a round whose
-  active set is the last round's reuses its factor, the refinement stops at its fixed point
-  (16 ε relative), and the rounds stop once an accepted round's active set comes back with
-  its refinement converged. One program per QP, so each QP stops on its own; ``"xla"`` under
-  ``vmap`` runs to the batch's last. On the CPU (float64, ``bench_qp.py --solver kernel
-  --early-stop``, 40
-  cascade states, 500 corpus QPs) the fractions within 1e-6 of DAQP and SOLVED were those of
-  ``qp.solve`` on every kind;
+  stops early: a round whose active set is the last round's reuses its factor, the refinement
+  stops at its fixed point (16 ε relative), and the rounds stop once an accepted round's active
+  set comes back with its refinement converged. One program per QP, so each QP stops on its
+  own; ``"xla"`` under ``vmap`` runs to the batch's last. On the CPU (float64, ``bench_qp.py
+  --solver kernel --early-stop``, 40 cascade states, 500 corpus QPs) the fractions within 1e-6
+  of DAQP and SOLVED were those of ``qp.solve`` on every kind;
 * ``K⁻¹`` is an explicit inverse by Gauss–Jordan sweeps with diagonal pivoting
   (:func:`hqp_jax.kkt._sweep_inverse`; valid without row exchanges: K is positive definite)
   instead of the inverse from a Cholesky factor; the polish keeps Cholesky solves (by masked
@@ -440,6 +438,7 @@ def _polish(Ps, qs, As, ls, us, eq, eye, pad2, cand, out, res, unscale, residual
             lower, upper = active_set(r)
             r = run(r, lower, upper, factor(lower, upper))
     return (*r.out, *r.res, r.polished, r.k)
+
 
 def _until(n: int, count, done, body, init):
     """Up to ``n`` applications of ``body`` to ``init``, none once ``done(carry)``;

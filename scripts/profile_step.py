@@ -266,7 +266,7 @@ def main(argv=None) -> int:
         timeit("admm level QP (default)",
                jax.vmap(lambda pr: qpmod.solve(pr, qpmod.ADMMSettings()).x), problem)
         # The same ADMM as one kernel (hqp_jax.qp_kernel): its default 3 polish rounds and 1
-        # round (the rounds were most of its time on a GPU; its early-stop form is CPU-only).
+        # round (the rounds were most of its time on a GPU; the kernel refuses its early stop).
         for rounds in (3, 1):
             s = qpmod.ADMMSettings(polish_rounds=rounds)
             name = f"admm level QP (qp_kernel, {rounds} polish rounds)"

@@ -89,9 +89,7 @@ def test_interpret_kernel_equals_its_body():
         # the early-stop form too: x, status and the rounds the kernel reports (its packed
         # info vector) are its body's
         ea, ra = jax.jit(jax.vmap(lambda Q: qp_kernel._run(s, "interpret", 1, True, Q, None)))(Q)
-        eb = jax.jit(jax.vmap(lambda Q: qp_kernel.solve(Q, s, impl="xla", early_stop=True)))(Q)
-        rb = jax.jit(jax.vmap(lambda Q: qp_kernel.polish_rounds_run(
-            Q, s, impl="xla", early_stop=True)))(Q)
+        eb, rb = jax.jit(jax.vmap(lambda Q: qp_kernel._run(s, "xla", 1, True, Q, None)))(Q)
         np.testing.assert_allclose(np.asarray(ea.x), np.asarray(eb.x), rtol=0, atol=1e-8)
         np.testing.assert_array_equal(np.asarray(ea.status), np.asarray(eb.status))
         np.testing.assert_array_equal(np.asarray(ra), np.asarray(rb))
@@ -255,8 +253,9 @@ def test_early_stop_forms_lower_for_cuda(loops, dtype, monkeypatch):
         fn.trace(Q).lower(lowering_platforms=("cuda",))
     assert errors.lowered == 1 and errors == []
     assert len(errors.modules) == 1
-    assert ("scf.while" in errors.modules[0]) == (loops == "while")
-    assert "scf.if" in errors.modules[0]
+    text = str(errors.modules[0])
+    assert ("scf.while" in text) == (loops == "while")
+    assert "scf.if" in text
 
 
 @pytest.mark.timeout(180)

@@ -30,7 +30,7 @@ def verified():
     Yields a list of problems, one message per weak-scalar select and per module the verifier
     rejects (empty: all good), with three attributes: ``lowered``, the number of modules
     lowered, ``kernels``, their kernel functions' source locations (``"kernel at FILE:LINE"``),
-    and ``modules``, their MLIR text. Use
+    and ``modules``, the modules themselves (``str()`` gives the MLIR text). Use
     as ``with verified() as errors: <lower>`` and assert both ``errors == []`` and
     ``errors.lowered`` (a block that lowered no Triton module would otherwise pass vacuously).
     """
@@ -65,7 +65,7 @@ def verified():
         errors.lowered += 1
         info = getattr(jaxpr, "debug_info", None)
         errors.kernels.append(str(getattr(info, "func_src_info", None)))
-        errors.modules.append(str(result.module))
+        errors.modules.append(result.module)
         try:
             if result.module.operation.verify() is False:
                 errors.append("MLIR's verifier rejected a module")
