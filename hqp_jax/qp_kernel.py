@@ -14,29 +14,26 @@ Measured (one H200, float32, 2026-12-15): 8.95 × 10⁶ cascade-level QPs/s (15 
 4 warps 2.7 × 10⁶); the corpus's 27 × 54 level QPs (padded to 32 × 64) 1.83 × 10⁶ /s. The
 polish is most of it: with ``polish_rounds=1`` 1.89 × 10⁷ cascade-level QPs/s in one H100 run
 (each round is a serial chain of masked reductions: Gram product, Cholesky, substitutions).
-Those figures are of the fixed-round polish, the default (``early_stop=False``). The polish
-can also stop per QP as :mod:`hqp_jax.native`'s does (``early_stop=True``, below; on the
-cascade's rHQP level QPs, float32 and float64, 12 states, it runs one round of the three),
-but **not in the Triton kernel** (``impl="pallas"``, which ``"auto"`` picks on a GPU): a
-variant of its module (commit 533c72e, which also gated the refinement's two P~ tests by a
-``cond``, since reverted) passes MLIR's verifier, yet on an H200 (jax 0.11.2, 2026-12-20)
-Triton's compiler aborted the process on it ("LLVM Fatal Error while compiling Triton kernel:
-Invalid out-dim size 0 for out-dim 'dim1'"); the form here has not been compiled on a GPU. So
-:func:`solve` refuses ``early_stop=True`` with ``impl="pallas"`` (a ``ValueError``, not a
-crash). Which construct Triton rejects (the rounds' ``while`` / ``cond`` with the factor in the
-carry, the refinement's ``while``, or the gate) is not known yet;
-``scripts/probe_early_stop.py`` compiles it in a child process to find out, with its loops
-written as ``while_loop``s and as ``fori_loop``s skipped by a ``cond`` (``_LOOPS``).
+Those figures are of the fixed rounds (``early_stop=False``). By default the polish stops per
+QP, as :mod:`hqp_jax.native`'s does (``early_stop=True``, below): on the cascade's rHQP level
+QPs it runs one round of the three, and on one H200 (float32, jax 0.11.2, 2026-12-20,
+``bench_qp.py --device gpu --solver kernel``, 12 cascade states tiled to 262 144) it gave
+1.84 × 10⁷ cascade-level QPs/s against 8.75 × 10⁶ with the fixed rounds in the same call, with
+the same fractions within 1e-6 of DAQP and SOLVED. Its loops are fixed-length ``fori_loop``s
+whose body a ``cond`` skips once done (scf.for + scf.if in Triton): written as
+``while_loop``s (scf.while) the same module passes MLIR's verifier but aborts Triton's compiler
+on the GPU ("LLVM Fatal Error while compiling Triton kernel: Invalid out-dim size 0 for out-dim
+'dim1'", H200, jax 0.11.2, twice), so :func:`_until` never emits one.
 
 Differences from :func:`hqp_jax.qp.solve` (round-off only):
 
-* with ``early_stop=True`` (``"xla"`` / ``"interpret"`` only; :func:`_polish`) the polish
-  stops early: a round whose active set is the last round's reuses its factor, the refinement
-  stops at its fixed point (16 ε relative), and the rounds stop once an accepted round's active
-  set comes back with its refinement converged. One program per QP, so each QP stops on its
-  own; ``"xla"`` under ``vmap`` runs to the batch's last. On the CPU (float64, ``bench_qp.py
-  --solver kernel --early-stop``, 40 cascade states, 500 corpus QPs) the fractions within 1e-6
-  of DAQP and SOLVED were those of ``qp.solve`` on every kind;
+* with ``early_stop=True`` (the default; :func:`_polish`) the polish stops early: a round
+  whose active set is the last round's reuses its factor, the refinement stops at its fixed
+  point (16 ε relative), and the rounds stop once an accepted round's active set comes back
+  with its refinement converged. One program per QP, so each QP stops on its
+  own; ``"xla"`` under ``vmap`` computes every round and selects (no saving there). On the CPU
+  (float64, ``bench_qp.py --solver kernel``, 40 cascade states, 500 corpus QPs) the fractions
+  within 1e-6 of DAQP and SOLVED were those of ``qp.solve`` on every kind;
 * ``K⁻¹`` is an explicit inverse by Gauss–Jordan sweeps with diagonal pivoting
   (:func:`hqp_jax.kkt._sweep_inverse`; valid without row exchanges: K is positive definite)
   instead of the inverse from a Cholesky factor; the polish keeps Cholesky solves (by masked
@@ -80,10 +77,6 @@ __all__ = ["IMPLS", "polish_rounds_run", "resolve", "solve"]
 IMPLS = ("auto", "pallas", "interpret", "xla")
 _NUM_WARPS = 1  # one warp per QP: a 32 × 16 block is 16 registers per thread
 _INFO = 16  # (prim, dual, status, polished, rounds) packed in one power-of-two vector
-# How the early stop's loops are written (read at trace time; ``scripts/probe_early_stop.py``
-# sets it): "while" = lax.while_loop (scf.while in Triton), "for" = a fixed-length fori_loop
-# whose body is skipped by a lax.cond once done (scf.for + scf.if). Same results.
-_LOOPS = "while"
 
 
 def resolve(impl: str) -> str:
@@ -388,7 +381,7 @@ def _polish(Ps, qs, As, ls, us, eq, eye, pad2, cand, out, res, unscale, residual
             return k + 1, conv, xn, yn, oz
 
         v = (jnp.zeros((), jnp.int32), false, px, py, jnp.zeros_like(py))
-        _, conv, px, py, _ = _until(s.polish_iters, lambda v: v[0], lambda v: v[1], step, v)
+        _, conv, px, py, _ = _until(s.polish_iters, lambda v: v[1], step, v)
         return px, py, conv
 
     def active_set(r: _Round):
@@ -432,7 +425,7 @@ def _polish(Ps, qs, As, ls, us, eq, eye, pad2, cand, out, res, unscale, residual
                jnp.where(eye, one, zero), jnp.zeros_like(qs), jnp.zeros_like(ls),
                jnp.zeros_like(ls), false, false, cand, out, res, false)
     if early_stop:
-        r = _until(s.polish_rounds, lambda r: r.k, lambda r: r.done, one_round, r)
+        r = _until(s.polish_rounds, lambda r: r.done, one_round, r)
     else:
         for _ in range(s.polish_rounds):
             lower, upper = active_set(r)
@@ -440,12 +433,11 @@ def _polish(Ps, qs, As, ls, us, eq, eye, pad2, cand, out, res, unscale, residual
     return (*r.out, *r.res, r.polished, r.k)
 
 
-def _until(n: int, count, done, body, init):
-    """Up to ``n`` applications of ``body`` to ``init``, none once ``done(carry)``;
-    ``count(carry)``: the applications so far (``body`` advances it). Written per ``_LOOPS``."""
-    if _LOOPS == "for":
-        return lax.fori_loop(0, n, lambda _, v: lax.cond(done(v), lambda v: v, body, v), init)
-    return lax.while_loop(lambda v: (count(v) < n) & ~done(v), body, init)
+def _until(n: int, done, body, init):
+    """Up to ``n`` applications of ``body`` to ``init``, none once ``done(carry)``: a
+    fixed-length ``fori_loop`` whose body a ``cond`` skips (scf.for + scf.if), not a
+    ``while_loop``, whose scf.while aborted Triton's compiler (module docstring)."""
+    return lax.fori_loop(0, n, lambda _, v: lax.cond(done(v), lambda v: v, body, v), init)
 
 
 def _pack(prim, dual, status, polished, rounds, dtype):
@@ -528,7 +520,7 @@ _DEFAULT = qpmod.ADMMSettings()
 
 def solve(qp: qpmod.QP, settings: qpmod.ADMMSettings = _DEFAULT,
           warm: qpmod.QPState | None = None, impl: str = "auto",
-          num_warps: int = _NUM_WARPS, early_stop: bool = False) -> qpmod.QPSolution:
+          num_warps: int = _NUM_WARPS, early_stop: bool = True) -> qpmod.QPSolution:
     """:func:`hqp_jax.qp.solve` as one fused kernel (same arguments, same result record).
 
     Args:
@@ -538,11 +530,9 @@ def solve(qp: qpmod.QP, settings: qpmod.ADMMSettings = _DEFAULT,
         warm: optional :class:`~hqp_jax.qp.QPState` warm start.
         impl: static, ``"auto"`` | ``"pallas"`` | ``"interpret"`` | ``"xla"`` (module docstring).
         num_warps: static, Triton warps per program (``"pallas"`` only).
-        early_stop: static. ``False`` (default): the fixed rounds of ``qp.solve``, the form
-            compiled and measured on H100 and H200. ``True``: the polish's per-QP early stops
-            (:func:`_polish`; the two differ by round-off), ``"xla"`` and ``"interpret"`` only
-            (with ``"pallas"`` a ``ValueError``: Triton's compiler aborted on it, module
-            docstring).
+        early_stop: static. ``True`` (default): the polish's per-QP early stops
+            (:func:`_polish`; 2.1× the fixed rounds' QPs/s on the cascade's levels on an
+            H200). ``False``: the fixed rounds of ``qp.solve``; the two differ by round-off.
 
     Returns:
         :class:`~hqp_jax.qp.QPSolution`, unscaled, OSQP's infinity-norm residuals.
@@ -557,18 +547,12 @@ def _check(impl, num_warps, early_stop) -> str:
         raise ValueError(f"num_warps must be a positive int, got {num_warps!r}")
     if not isinstance(early_stop, bool):
         raise ValueError(f"early_stop must be a bool, got {early_stop!r}")
-    if early_stop and impl == "pallas":
-        raise ValueError(
-            "early_stop=True is not available with impl='pallas': Triton's compiler aborted the "
-            "process on an early-stop module on an H200 (jax 0.11.2, 2026-12-20: 'Invalid "
-            "out-dim size 0 for out-dim dim1'); use early_stop=False (the default) on a GPU, or "
-            "scripts/probe_early_stop.py to test it")
     return impl
 
 
 def polish_rounds_run(qp: qpmod.QP, settings: qpmod.ADMMSettings = _DEFAULT,
                       warm: qpmod.QPState | None = None, impl: str = "auto",
-                      num_warps: int = _NUM_WARPS, early_stop: bool = False) -> jax.Array:
+                      num_warps: int = _NUM_WARPS, early_stop: bool = True) -> jax.Array:
     """The polish rounds :func:`solve` runs on ``qp`` with the same arguments: () int32 in
     ``[0, settings.polish_rounds]`` (0 when the polish is off or the input is not finite).
     A diagnostic of the early stop (``vmap`` for batches; not differentiable)."""

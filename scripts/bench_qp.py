@@ -99,9 +99,9 @@ def parse_args(argv=None):
                         "its plain-JAX form elsewhere) or hqp_jax.ipm (interior point)")
     p.add_argument("--num-warps", type=int, default=1,
                    help="Triton warps per QP of --solver kernel")
-    p.add_argument("--early-stop", action="store_true",
-                   help="--solver kernel with the polish's per-QP early stops (early_stop=True; "
-                        "refused by the Pallas kernel, i.e. with --device gpu: hqp_jax.qp_kernel)")
+    p.add_argument("--no-early-stop", dest="early_stop", action="store_false",
+                   help="--solver kernel with the fixed polish rounds (early_stop=False) "
+                        "instead of its default per-QP early stops (hqp_jax.qp_kernel)")
     p.add_argument("--ipm-iters", type=int, default=50, help="IPMSettings.iters")
     p.add_argument("--ipm-no-polish", action="store_true",
                    help="IPMSettings.polish = False (default: the active-set polish on)")
@@ -364,7 +364,7 @@ class Kernel:
 
     admm: object
     num_warps: int = 1
-    early_stop: bool = False
+    early_stop: bool = True
 
 
 def solve_any(qp, settings, warm=None):
@@ -736,10 +736,6 @@ def main(argv=None) -> int:
                   "--solver native (same iterations)", flush=True)
             a.skip_sweep = True
     if a.solver == "kernel":
-        if a.early_stop and a.device != "cpu":
-            raise SystemExit("--early-stop is refused by qp_kernel's Triton kernel (it aborted "
-                             "Triton's compiler on an H200): use --device cpu, or "
-                             "scripts/probe_early_stop.py on a GPU")
         settings = Kernel(settings, a.num_warps, a.early_stop)
         if not a.skip_sweep:
             print("[bench_qp] the iteration sweep runs hqp_jax.qp's iterate: skipped for "

@@ -10,13 +10,11 @@
 #        qp (bench_qp batched on the GPU, issue #3),
 #        short (sweep + a shorter tuning run + ADMM throughput, for one call),
 #        kernels (the fused kernels, first measured 2026-12-15 on an H200: qp_kernel's batched float32
-#          throughput on the cascade and corpus rHQP level 1, issue #3; bench_gpu with
-#          kkt="fused" and physics in the same run, then the default, issue #6),
+#          throughput on the cascade and corpus rHQP level 1, its default early stop and then
+#          its fixed polish rounds, issue #3; bench_gpu with kkt="fused" and physics in the
+#          same run, then the default, issue #6),
 #        kernels_baseline (kernels' baselines: qp.solve's ADMM on the same QPs, and
-#          bench_gpu --solver admm, which takes qp_kernel on a GPU),
-#        probe (does qp_kernel's early-stop polish compile on this GPU now, and how fast is it
-#          next to the fixed rounds; each form in its own child process: its first compile, on an
-#          H200 2026-12-20, aborted the process).
+#          bench_gpu --solver admm, which takes qp_kernel on a GPU).
 # Every step runs under its own `timeout` so that one slow step still leaves the others' JSON.
 # The GPU machine has no MuJoCo: see ../shared/gpu/README.md (wheels carried in .whl/). bench_qp's
 # references are daqp, else proxsuite, which it lacks too: `pip download --no-deps
@@ -81,9 +79,6 @@ case "$PHASE" in
         --batches 1,4096,65536 --json "$OUT/bench_qp_gpu_admm.json"
     fi
     ;;
-  probe)
-    step 300 probe python3 scripts/probe_early_stop.py --batch 262144 --json "$OUT/probe.json"
-    ;;
   kernels | kernels_baseline)
     # float32, 60 corpus QPs + 12 cascade states; one QP solver each, the same problems
     # (arrays, not strings: --refs '' must reach Python as an empty argument).
@@ -94,6 +89,8 @@ case "$PHASE" in
     if [ "$PHASE" = kernels ]; then
       step 110 bench_qp_kernel "${qp_f32[@]}" --solver kernel --batches 4096,65536,262144 \
         --json "$OUT/bench_qp_gpu_kernel.json"
+      step 110 bench_qp_kernel_fixed "${qp_f32[@]}" --solver kernel --no-early-stop \
+        --batches 262144 --json "$OUT/bench_qp_gpu_kernel_fixed.json"
       step 150 bench_gpu_fused "${rollouts[@]}" --kkt fused --json "$OUT/bench_gpu_fused.json"
       step 100 bench_gpu_default "${rollouts[@]}" --skip-physics --json "$OUT/bench_gpu_default.json"
     else

@@ -265,13 +265,16 @@ def main(argv=None) -> int:
                    jax.vmap(lambda pr, s=s: ipm.solve(pr, s).x), problem)
         timeit("admm level QP (default)",
                jax.vmap(lambda pr: qpmod.solve(pr, qpmod.ADMMSettings()).x), problem)
-        # The same ADMM as one kernel (hqp_jax.qp_kernel): its default 3 polish rounds and 1
-        # round (the rounds were most of its time on a GPU; the kernel refuses its early stop).
-        for rounds in (3, 1):
+        # The same ADMM as one kernel (hqp_jax.qp_kernel): its default (3 polish rounds that
+        # stop per QP), the fixed 3 rounds and the fixed 1 round (the rounds were most of its
+        # time on a GPU).
+        for rounds, early in ((3, True), (3, False), (1, False)):
             s = qpmod.ADMMSettings(polish_rounds=rounds)
-            name = f"admm level QP (qp_kernel, {rounds} polish rounds)"
+            name = (f"admm level QP (qp_kernel, {rounds} polish rounds"
+                    f"{', early stop' if early else ', fixed'})")
             try:
-                timeit(name, jax.vmap(lambda pr, s=s: qp_kernel.solve(pr, s).x), problem)
+                timeit(name, jax.vmap(lambda pr, s=s, es=early: qp_kernel.solve(
+                    pr, s, early_stop=es).x), problem)
             except Exception as e:  # noqa: BLE001
                 failed(name, e)
 

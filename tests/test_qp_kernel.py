@@ -86,14 +86,19 @@ def test_interpret_kernel_equals_its_body():
         np.testing.assert_allclose(np.asarray(a.x), np.asarray(b.x), rtol=0, atol=1e-8)
         np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
         assert np.all(np.asarray(a.status) == qp.SOLVED)
-        # the early-stop form too: x, status and the rounds the kernel reports (its packed
-        # info vector) are its body's
-        ea, ra = jax.jit(jax.vmap(lambda Q: qp_kernel._run(s, "interpret", 1, True, Q, None)))(Q)
-        eb, rb = jax.jit(jax.vmap(lambda Q: qp_kernel._run(s, "xla", 1, True, Q, None)))(Q)
-        np.testing.assert_allclose(np.asarray(ea.x), np.asarray(eb.x), rtol=0, atol=1e-8)
-        np.testing.assert_array_equal(np.asarray(ea.status), np.asarray(eb.status))
-        np.testing.assert_array_equal(np.asarray(ra), np.asarray(rb))
-        assert np.all((np.asarray(ra) >= 1) & (np.asarray(ra) <= s.polish_rounds))
+        # the rounds the kernel reports (its packed info vector) are its body's, and the
+        # fixed-round form (early_stop=False) is its body's too
+        for early in (True, False):
+            ea, ra = jax.jit(jax.vmap(lambda Q, e=early: qp_kernel._run(
+                s, "interpret", 1, e, Q, None)))(Q)
+            eb, rb = jax.jit(jax.vmap(lambda Q, e=early: qp_kernel._run(
+                s, "xla", 1, e, Q, None)))(Q)
+            np.testing.assert_allclose(np.asarray(ea.x), np.asarray(eb.x), rtol=0, atol=1e-8)
+            np.testing.assert_array_equal(np.asarray(ea.status), np.asarray(eb.status))
+            np.testing.assert_array_equal(np.asarray(ra), np.asarray(rb))
+            assert np.all((np.asarray(ra) >= 1) & (np.asarray(ra) <= s.polish_rounds))
+            if not early:
+                assert np.all(np.asarray(ra) == s.polish_rounds)
         xr = reference.solve_reference(*(p[k] for k in FIELDS), solver="daqp")[0]
         assert np.max(np.abs(np.asarray(a.x[0]) - xr)) <= 1e-6 * max(1.0, np.max(np.abs(xr)))
 
@@ -114,8 +119,7 @@ def _rounds(Q, s, early_stop=True):
 
 
 @pytest.mark.timeout(200)
-@pytest.mark.parametrize("loops", ["while", "for"])
-def test_polish_stops_early_as_native_does(loops, monkeypatch):
+def test_polish_stops_early_as_native_does():
     """The polish's rounds stop once an accepted round's active set comes back with its
     refinement converged (hqp_jax.native's rule; qp.solve runs its 3 rounds on to no effect).
     Box-constrained QPs with active bounds (the cascade's rHQP levels are box-like and stop
@@ -125,8 +129,7 @@ def test_polish_stops_early_as_native_does(loops, monkeypatch):
     16 ε test, so small_problem's rounds do not stop: all 3 run, as in qp.solve. The
     refinement's own stop is not fooled by a direction P sees only at 1e-14 (below δ = 1e-9)
     with a gradient on it, where each step moves x3 by ~g / δ: x as qp.solve's full refinement
-    to 1e-12 there. Both ways of writing the stops' loops (qp_kernel._LOOPS)."""
-    monkeypatch.setattr(qp_kernel, "_LOOPS", loops)
+    to 1e-12 there."""
     s, s20 = qp.ADMMSettings(), qp.ADMMSettings(polish_rounds=20)
     rng = np.random.default_rng(0)
     for _ in range(3):
@@ -145,13 +148,11 @@ def test_polish_stops_early_as_native_does(loops, monkeypatch):
 
 
 @pytest.mark.timeout(200)
-@pytest.mark.parametrize("loops", ["while", "for"])
-def test_polish_early_stop_refactors_a_changed_active_set(loops, monkeypatch):
+def test_polish_early_stop_refactors_a_changed_active_set():
     """After 2 ADMM iterations the first polish round reads a wrong active set off the iterate
     (one round: not SOLVED); the next rounds change it, so each must factor its own K_p (a
     stale factor gives another x), and they stop once it settles: 2–5 rounds of a budget of 6,
-    x equal to the fixed 6-round form's and qp.solve's to 1e-10, SOLVED (both loop forms)."""
-    monkeypatch.setattr(qp_kernel, "_LOOPS", loops)
+    x equal to the fixed 6-round form's and qp.solve's to 1e-10, SOLVED."""
     for seed in range(3):
         Q = _box_qp(np.random.default_rng(seed))
         s1, s6 = (qp.ADMMSettings(iters=2, polish_rounds=r) for r in (1, 6))
@@ -209,23 +210,23 @@ def test_non_finite_input_gradients_and_errors():
         qp_kernel.solve(Q, num_warps=0)
     with pytest.raises(ValueError, match="early_stop"):
         qp_kernel.solve(Q, early_stop=1)
-    # the early-stop form aborted Triton's compiler on an H200: refused on the GPU path
-    for fn in (qp_kernel.solve, qp_kernel.polish_rounds_run):
-        with pytest.raises(ValueError, match="early_stop=True is not available"):
-            fn(Q, impl="pallas", early_stop=True)
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
-def test_lowers_to_one_triton_kernel_for_cuda(dtype):
-    """The batched solve lowers for a CUDA GPU (cross-platform lowering on this CPU: Pallas's
-    Triton lowering runs, the Triton compile itself needs a GPU) to exactly one Triton kernel
-    call: no per-iteration XLA ops remain outside it, and MLIR's verifier accepts the Triton
-    module (tests/triton_verify.py: an ill-typed select lowered here and failed on an H100)."""
+@pytest.mark.parametrize("early_stop,dtype", [(True, jnp.float32), (True, jnp.float64),
+                                              (False, jnp.float32)])
+def test_lowers_to_one_triton_kernel_for_cuda(early_stop, dtype):
+    """The batched solve (early stop and fixed rounds) lowers for a CUDA GPU (cross-platform
+    lowering on this CPU: Pallas's Triton lowering runs, the Triton compile itself needs a GPU)
+    to exactly one Triton kernel call: no per-iteration XLA ops remain outside it, and MLIR's
+    verifier accepts the Triton module (tests/triton_verify.py: an ill-typed select lowered
+    here and failed on an H100). The module has no scf.while: the early stop's loops written
+    as while_loops verified here too but aborted Triton's compiler on an H200; as scf.for with
+    scf.if skips (what it has) they compiled and ran there."""
     B, n, m = 4, 15, 30
     z = lambda *s: jnp.zeros(s, dtype)  # noqa: E731
     Q = qp.QP(z(B, n, n), z(B, n), z(B, m, n), z(B, m), z(B, m))
-    fn = jax.jit(jax.vmap(lambda Q: qp_kernel.solve(Q, impl="pallas")))
+    fn = jax.jit(jax.vmap(lambda Q: qp_kernel.solve(Q, impl="pallas", early_stop=early_stop)))
     with verified() as errors, jax.enable_x64(dtype == jnp.float64):  # float32: as on a GPU
         text = fn.trace(Q).lower(lowering_platforms=("cuda",)).as_text()
     assert errors.lowered == 1 and errors == []
@@ -233,53 +234,6 @@ def test_lowers_to_one_triton_kernel_for_cuda(dtype):
     # the iterations are inside the kernel (its Triton module, serialized in the text, has
     # the ADMM's and the polish's loops as scf loops, not stablehlo.while)
     assert "stablehlo.while" not in text
-
-
-@pytest.mark.timeout(120)
-@pytest.mark.parametrize("loops,dtype", [("while", jnp.float32), ("for", jnp.float32),
-                                         ("while", jnp.float64)])
-def test_early_stop_forms_lower_for_cuda(loops, dtype, monkeypatch):
-    """The early-stop form (refused by solve with impl="pallas"; scripts/probe_early_stop.py
-    compiles it on a GPU through qp_kernel._run) lowers to one Triton module that MLIR's
-    verifier accepts, in both loop forms: scf.while for "while", none for "for" (scf.for +
-    scf.if), so a GPU probe spends device time only on Triton's own compile."""
-    monkeypatch.setattr(qp_kernel, "_LOOPS", loops)
-    B, n, m = 4, 15, 30
-    z = lambda *s: jnp.zeros(s, dtype)  # noqa: E731
-    Q = qp.QP(z(B, n, n), z(B, n), z(B, m, n), z(B, m), z(B, m))
-    fn = jax.jit(jax.vmap(lambda Q: qp_kernel._run(qp.ADMMSettings(), "pallas", 1, True, Q,
-                                                   None)[0].x))
-    with verified() as errors, jax.enable_x64(dtype == jnp.float64):
-        fn.trace(Q).lower(lowering_platforms=("cuda",))
-    assert errors.lowered == 1 and errors == []
-    assert len(errors.modules) == 1
-    text = str(errors.modules[0])
-    assert ("scf.while" in text) == (loops == "while")
-    assert "scf.if" in text
-
-
-@pytest.mark.timeout(180)
-def test_probe_early_stop_script_runs(tmp_path):
-    """scripts/probe_early_stop.py (the GPU probe of the early-stop form, one child process per
-    form so that a compiler abort is reported) runs end to end on the CPU with impl="xla": all
-    three forms report a throughput, rounds within the budget (the fixed form all 3, the two
-    early-stop loop forms the same), and x equal to the plain-JAX body's on the first 64 QPs
-    to 1e-5 (float32)."""
-    import json
-    import pathlib
-    import subprocess
-    import sys
-
-    script = pathlib.Path(__file__).resolve().parents[1] / "scripts" / "probe_early_stop.py"
-    out = tmp_path / "probe.json"
-    subprocess.run([sys.executable, str(script), "--batch", "128", "--impl", "xla", "--json",
-                    str(out)], check=True, timeout=170)
-    rec = json.loads(out.read_text())
-    for form in ("fixed", "stop", "stop_for"):
-        r = rec[form]
-        assert r["early_stop"] == (form != "fixed") and r["qps_per_s"] > 0
-        assert sum(r["rounds"].values()) == 128 and r["max_dx_vs_xla"] <= 1e-5
-        assert all(1 <= int(k) <= 3 for k in r["rounds"])
-    assert rec["fixed"]["rounds"] == {"3": 128}
-    assert rec["stop"]["rounds"] == rec["stop_for"]["rounds"]
-    assert (rec["stop"]["loops"], rec["stop_for"]["loops"]) == ("while", "for")
+    module = str(errors.modules[0])
+    assert "scf.for" in module and "scf.while" not in module
+    assert ("scf.if" in module) == early_stop
