@@ -39,3 +39,6 @@ def test_gpu_rollout_triton_modules_verify(name, monkeypatch):
     files = sorted(k.rsplit("/", 1)[-1].split(":")[0] for k in errors.kernels)
     assert files == sorted([level_kernel] * 3 + ["nullspace.py"] * 2), errors.kernels
     assert text.count("__gpu$xla.gpu.triton") == errors.lowered == 5
+    # no kernel loops as scf.while: qp_kernel's early stop written with while_loops aborted
+    # Triton's compiler on an H200 (2026-12-20) though the verifier accepted it
+    assert not any("scf.while" in str(m) for m in errors.modules)
