@@ -186,7 +186,7 @@ def _cho_solve(L, b, n):
 
 
 def _solve_padded(P, q, A, l, u, x0, z0, y0, *, n: int, m: int, s: qpmod.ADMMSettings,
-                  early_stop: bool = False):
+                  early_stop: bool):
     """The whole solve of one padded QP (N, M as above); returns padded ``x, z, y`` and
     ``(prim, dual, status, polished, rounds)`` as scalars of the data's dtype (``rounds``: the
     polish rounds run, a diagnostic)."""
@@ -531,8 +531,8 @@ def solve(qp: qpmod.QP, settings: qpmod.ADMMSettings = _DEFAULT,
         impl: static, ``"auto"`` | ``"pallas"`` | ``"interpret"`` | ``"xla"`` (module docstring).
         num_warps: static, Triton warps per program (``"pallas"`` only).
         early_stop: static. ``True`` (default): the polish's per-QP early stops
-            (:func:`_polish`; 2.1× the fixed rounds' QPs/s on the cascade's levels on an
-            H200). ``False``: the fixed rounds of ``qp.solve``; the two differ by round-off.
+            (:func:`_polish`; 2.1× the fixed rounds' QPs/s on the cascade's rHQP level 1
+            on an H200). ``False``: the fixed rounds of ``qp.solve``; the two differ by round-off.
 
     Returns:
         :class:`~hqp_jax.qp.QPSolution`, unscaled, OSQP's infinity-norm residuals.

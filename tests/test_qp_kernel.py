@@ -81,23 +81,20 @@ def test_interpret_kernel_equals_its_body():
     probs[-1]["l"][29] = -np.inf
     for p in probs:
         Q = qp.QP(*(jnp.stack([jnp.asarray(p[k])] * 2) for k in FIELDS))
-        a = jax.jit(jax.vmap(lambda Q: qp_kernel.solve(Q, s, impl="interpret")))(Q)
-        b = jax.jit(jax.vmap(lambda Q: qp_kernel.solve(Q, s, impl="xla")))(Q)
-        np.testing.assert_allclose(np.asarray(a.x), np.asarray(b.x), rtol=0, atol=1e-8)
-        np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
-        assert np.all(np.asarray(a.status) == qp.SOLVED)
-        # the rounds the kernel reports (its packed info vector) are its body's, and the
-        # fixed-round form (early_stop=False) is its body's too
+        # both polish forms (the default early stop, then the fixed rounds): x, status and
+        # the rounds the kernel reports (its packed info vector) are its body's
         for early in (True, False):
-            ea, ra = jax.jit(jax.vmap(lambda Q, e=early: qp_kernel._run(
-                s, "interpret", 1, e, Q, None)))(Q)
-            eb, rb = jax.jit(jax.vmap(lambda Q, e=early: qp_kernel._run(
-                s, "xla", 1, e, Q, None)))(Q)
+            run = lambda impl, e=early: jax.jit(jax.vmap(  # noqa: E731
+                lambda Q: qp_kernel._run(s, impl, 1, e, Q, None)))(Q)
+            (ea, ra), (eb, rb) = run("interpret"), run("xla")
             np.testing.assert_allclose(np.asarray(ea.x), np.asarray(eb.x), rtol=0, atol=1e-8)
             np.testing.assert_array_equal(np.asarray(ea.status), np.asarray(eb.status))
             np.testing.assert_array_equal(np.asarray(ra), np.asarray(rb))
+            assert np.all(np.asarray(ea.status) == qp.SOLVED)
             assert np.all((np.asarray(ra) >= 1) & (np.asarray(ra) <= s.polish_rounds))
-            if not early:
+            if early:
+                a = ea
+            else:
                 assert np.all(np.asarray(ra) == s.polish_rounds)
         xr = reference.solve_reference(*(p[k] for k in FIELDS), solver="daqp")[0]
         assert np.max(np.abs(np.asarray(a.x[0]) - xr)) <= 1e-6 * max(1.0, np.max(np.abs(xr)))
@@ -214,7 +211,7 @@ def test_non_finite_input_gradients_and_errors():
 
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("early_stop,dtype", [(True, jnp.float32), (True, jnp.float64),
-                                              (False, jnp.float32)])
+                                              (False, jnp.float32), (False, jnp.float64)])
 def test_lowers_to_one_triton_kernel_for_cuda(early_stop, dtype):
     """The batched solve (early stop and fixed rounds) lowers for a CUDA GPU (cross-platform
     lowering on this CPU: Pallas's Triton lowering runs, the Triton compile itself needs a GPU)
