@@ -430,9 +430,10 @@ def test_admm_levels_through_the_fused_kernel_equal_xla(states):
     same = sk == sx
     # Where they differ, only because a polish round was accepted in one and not in the
     # other (round-off of Cholesky vs sweep factors on ρ_p-penalized systems), the kernel
-    # must be the one that solved: measured with its fixed polish rounds, 1 of 8 (XLA's
-    # level 1 at 3.9e-3 primal residual, MAX_ITER; the kernel's 6e-14, SOLVED); the test
-    # runs its default early stop since 2026-12-20 and passes with the same bounds.
+    # must be the one that solved: measured, 1 of 8 (XLA's level 1 at 3.9e-3 primal
+    # residual, MAX_ITER; the kernel's 6e-14, SOLVED), the same state and statuses with the
+    # kernel's default early stop and its fixed rounds (2026-12-20: torques of the other 7
+    # within 1.8e-9 and 1.6e-9 relative of XLA's).
     assert np.all(same | (sk == cascade.OK)), (sk, sx)
     assert np.sum(same) >= 6, (sk, sx)
     scale = np.maximum(1.0, np.max(np.abs(tx), axis=1))
