@@ -30,10 +30,10 @@ Differences from :func:`hqp_jax.qp.solve` (round-off only):
 * with ``early_stop=True`` (the default; :func:`_polish`) the polish stops early: a round
   whose active set is the last round's reuses its factor, the refinement stops at its fixed
   point (16 ε relative), and the rounds stop once an accepted round's active set comes back
-  with its refinement converged. One program per QP, so each QP stops on its
-  own; ``"xla"`` under ``vmap`` computes every round and selects (no saving there). On the CPU
-  (float64, ``bench_qp.py --solver kernel``, 40 cascade states, 500 corpus QPs) the fractions
-  within 1e-6 of DAQP and SOLVED were those of ``qp.solve`` on every kind;
+  with its refinement converged. One program per QP, so each QP stops on its own; ``"xla"``
+  under ``vmap`` computes every round and selects (no saving there). On the CPU (float64,
+  ``bench_qp.py --solver kernel``, 40 cascade states, 500 corpus QPs) the fractions within
+  1e-6 of DAQP and SOLVED were those of ``qp.solve`` on every kind;
 * ``K⁻¹`` is an explicit inverse by Gauss–Jordan sweeps with diagonal pivoting
   (:func:`hqp_jax.kkt._sweep_inverse`; valid without row exchanges: K is positive definite)
   instead of the inverse from a Cholesky factor; the polish keeps Cholesky solves (by masked
