@@ -270,19 +270,42 @@ def rel_error(prob: dict, x: np.ndarray, xr: np.ndarray) -> float:
     return float(max(e, viol / max(1.0, np.max(np.abs(A @ xr), initial=0.0))))
 
 
-def add_references(problems: list[dict]) -> None:
-    """``_xref`` (daqp, else proxsuite) and ``_ref`` (which) on every problem, in place."""
+def _reference(p: dict) -> tuple[np.ndarray, str]:
+    """daqp's solution of problem ``p``, else proxsuite's; and which one gave it."""
     from hqp_jax import reference
 
+    args = (p["P"], p["q"], p["A"], p["l"], p["u"])
+    x, _, st = reference.solve_reference(*args, solver="daqp")
+    name = "daqp"
+    if st != "solved" or not np.all(np.isfinite(x)):
+        x, _, st = reference.solve_reference(*args, solver="proxsuite")
+        name = "proxsuite" if st == "solved" else f"proxsuite:{st}"
+    return np.asarray(x, np.float64), name
+
+
+def rounded(p: dict, dtype) -> dict:
+    """Problem ``p`` with its data rounded to ``dtype`` and back to float64: the problem a
+    ``dtype`` solver is actually given."""
+    r = {k: np.asarray(np.asarray(p[k], dtype), np.float64) for k in "P q A l u".split()}
+    r["_pd"] = _pd(r["P"])
+    return r
+
+
+def add_references(problems: list[dict], dtype=np.float64) -> None:
+    """``_xref`` (daqp, else proxsuite) and ``_ref`` (which) on every problem, in place.
+
+    For a ``dtype`` other than float64 also ``_rounded`` (the problem rounded to ``dtype``),
+    ``_xref_rounded`` (its exact float64 solution) and ``_ceiling_err``: that solution's error
+    against ``_xref`` on the original problem: what an exact solver given the rounded data
+    reaches, since no ``dtype`` solver sees the digits the rounding dropped.
+    """
     for p in problems:
-        args = (p["P"], p["q"], p["A"], p["l"], p["u"])
         p["_pd"] = _pd(p["P"])
-        x, _, st = reference.solve_reference(*args, solver="daqp")
-        p["_ref"] = "daqp"
-        if st != "solved" or not np.all(np.isfinite(x)):
-            x, _, st = reference.solve_reference(*args, solver="proxsuite")
-            p["_ref"] = "proxsuite" if st == "solved" else f"proxsuite:{st}"
-        p["_xref"] = np.asarray(x, np.float64)
+        p["_xref"], p["_ref"] = _reference(p)
+        if np.dtype(dtype) != np.float64:
+            p["_rounded"] = rounded(p, dtype)
+            p["_xref_rounded"], _ = _reference(p["_rounded"])
+            p["_ceiling_err"] = rel_error(p, p["_xref_rounded"], p["_xref"])
 
 
 def by_kind(problems: list[dict]) -> dict[str, list[dict]]:
@@ -461,11 +484,13 @@ def latency(kinds: dict, settings, dtype, dev, n_solves: int, refs, warmup: int 
         sols = [jax.block_until_ready(fn(q)) for q in qps]  # accuracy + first-touch warm-up
         t = _time_calls([functools.partial(_blocking, fn, q) for q in qps], n_calls, warmup)
         errs = [rel_error(p, np.asarray(s.x), p["_xref"]) for p, s in zip(probs, sols, strict=True)]
-        # RealtimeQP on the CPU, for the ADMM: jitted (xla or native), and the native C entry.
+        # RealtimeQP on the CPU, for the ADMM: jitted (xla or native), and the native C entry;
+        # float64 only (the real-time path's dtype: its answers are checked to 1e-12).
         rt_solvers = {}
-        if dev.platform == "cpu" and isinstance(settings, Native):
+        rt = dev.platform == "cpu" and np.dtype(dtype) == np.float64
+        if rt and isinstance(settings, Native):
             rt_solvers = {"realtime": "native", "direct": "direct"}
-        elif dev.platform == "cpu" and isinstance(settings, qpmod.ADMMSettings):
+        elif rt and isinstance(settings, qpmod.ADMMSettings):
             rt_solvers = {"realtime": "xla"}
         admm = settings.admm if isinstance(settings, Native) else settings
         rts = {col: _realtime_latency(pp, admm, solver, dtype, n_calls, sols, warmup)
@@ -483,6 +508,13 @@ def latency(kinds: dict, settings, dtype, dev, n_solves: int, refs, warmup: int 
         )
         row["within_1e-6"] = share_within(errs, 1e-6)
         row["within_1e-9"] = share_within(errs, 1e-9)
+        if "_rounded" in probs[0]:  # reduced precision: the solver's error apart from the data's
+            errs_r = [rel_error(p["_rounded"], np.asarray(s.x), p["_xref_rounded"])
+                      for p, s in zip(probs, sols, strict=True)]
+            row["within_1e-3"] = share_within(errs, 1e-3)
+            row["within_1e-3_of_rounded"] = share_within(errs_r, 1e-3)
+            row["median_rel_err_of_rounded"] = float(np.median(errs_r))
+            row["rounded_ceiling_1e-3"] = share_within([p["_ceiling_err"] for p in probs], 1e-3)
         if isinstance(settings, Kernel) and settings.early_stop:  # rounds run per QP (diagnostic)
             row["polish_rounds_run"] = polish_rounds_histogram(qps, settings)
         names, counts = np.unique([p["_ref"] for p in probs], return_counts=True)
@@ -674,6 +706,17 @@ def print_report(out: dict) -> None:
         if r.get("polish_rounds_run"):
             line += "  rounds " + " ".join(f"{k}:{v}" for k, v in r["polish_rounds_run"].items())
         print(line)
+    rows = {k: r for k, r in out["latency"].items() if "within_1e-3" in r}
+    if rows:
+        print(f"\n{out['config']['dtype']} accuracy at 1e-3: ours vs the original problem's exact "
+              "solution, ours vs the rounded problem's (the problem it was given), and the "
+              "rounded problem's exact solution vs the original's (the data's ceiling)")
+        print(f"{'kind':28s} {'ours':>7s} {'ours/rnd':>8s} {'ceiling':>7s} {'med err/rnd':>11s}")
+        for kind, r in rows.items():
+            print(f"{kind:28s} {100 * r['within_1e-3']:>6.1f}% "
+                  f"{100 * r['within_1e-3_of_rounded']:>7.1f}% "
+                  f"{100 * r['rounded_ceiling_1e-3']:>6.1f}% "
+                  f"{r['median_rel_err_of_rounded']:>11.1e}")
     if out.get("sweep"):
         print("\nADMM iterations needed (smallest budget of "
               f"{out['config']['sweep']} with the share within tolerance; '-' = none)")
@@ -753,7 +796,7 @@ def main(argv=None) -> int:
     if a.source in ("corpus", "both"):
         problems += corpus_problems(a.n_problems, a.seed, a.kinds)
     t0 = time.perf_counter()
-    add_references(problems)
+    add_references(problems, dtype)
     kinds = by_kind(problems)
     print(f"[bench_qp] {len(problems)} problems, {len(kinds)} kinds; references in "
           f"{time.perf_counter() - t0:.1f} s", flush=True)
