@@ -17,7 +17,11 @@ and the device memory stats (``peak_bytes_in_use`` where the backend reports it)
 controlled rollouts achieved (``quality``: frame RMS / max error, not-solved share, saturation,
 non-finite envs), so that settings compare on more than speed. ``--trace DIR``: one more run
 under ``jax.profiler``, its device kernel time per env-step by the controller's ``hqp.*``
-named scopes (``kernels``; see :func:`kernel_breakdown`). float32 unless ``--x64``.
+named scopes (``kernels``; see :func:`kernel_breakdown`). ``--largest``: then the largest batch
+that fits the device's memory, found from the compiled programs' memory analysis and measured
+(``largest_search``; on the CPU, whose rollouts run in ``lax.map`` chunks of 64 envs, memory
+grows slower than the line through unchunked batches, so the batch found there is a lower
+bound). float32 unless ``--x64``.
 ``--json PATH`` writes everything.
 
     python scripts/bench_gpu.py --json out/bench_gpu.json                 # H100 / H200
@@ -84,6 +88,16 @@ def parse_args(argv=None):
     p.add_argument("--trace", metavar="DIR",
                    help="also run each controlled rollout once under jax.profiler and report "
                         "its device kernel time by the controller's named scopes (hqp.*)")
+    p.add_argument("--largest", action="store_true",
+                   help="after --batches, find the largest batch that fits and measure it: "
+                        "predicted from the measured batches' compiled memory (arguments + "
+                        "outputs + temporaries per device, linear in the batch), the largest "
+                        "power-of-two multiple of the largest measured batch within 90 %% of "
+                        "the device's memory, checked by compiling it (halved while over; "
+                        "halved again on an out-of-memory run)")
+    p.add_argument("--memory-limit", type=float, default=None, metavar="MIB",
+                   help="device memory for --largest in MiB (default: the device's "
+                        "bytes_limit; the CPU reports none)")
     p.add_argument("--json", help="write the results here")
     a = p.parse_args(argv)
     if a.batches is None:
@@ -241,6 +255,55 @@ def quality(mt, steps):
                 n_nonfinite_envs=int(np.sum(np.asarray(mt.nonfinite))))
 
 
+def memory_of(compiled) -> dict | None:
+    """The compiled program's memory analysis (bytes per device), or None."""
+    try:
+        ma = compiled.memory_analysis()
+    except Exception:  # noqa: BLE001 - not every backend implements it
+        return None
+    if ma is None:
+        return None
+    return {k: int(getattr(ma, k)) for k in (
+        "argument_size_in_bytes", "output_size_in_bytes", "temp_size_in_bytes",
+        "generated_code_size_in_bytes") if hasattr(ma, k)}
+
+
+def need_bytes(mem: dict | None) -> int | None:
+    """Device bytes a program needs at once: arguments + outputs + temporaries."""
+    if not mem or "temp_size_in_bytes" not in mem:
+        return None
+    return sum(mem.get(k, 0) for k in ("argument_size_in_bytes", "output_size_in_bytes",
+                                       "temp_size_in_bytes"))
+
+
+def device_memory_limit(dev, override_mib: float | None) -> int | None:
+    """``override_mib`` in bytes, else the device's ``bytes_limit`` (None where not reported)."""
+    if override_mib is not None:
+        return int(override_mib * 2**20)
+    try:
+        return int(dev.memory_stats()["bytes_limit"])
+    except Exception:  # noqa: BLE001 - the CPU reports no memory stats
+        return None
+
+
+def predict_largest(fit: list[tuple[int, int]], budget: float) -> int:
+    """The largest ``b_max * 2**k`` (k >= 0) whose memory, on the line through the two largest
+    measured ``(batch, bytes)`` points (through the origin if one), stays within ``budget``;
+    ``b_max`` itself if even it does not (it ran, so it fits)."""
+    fit = sorted(fit)
+    (b1, m1) = fit[-1]
+    if len(fit) > 1 and fit[-2][0] < b1:
+        b0, m0 = fit[-2]
+        slope = max((m1 - m0) / (b1 - b0), 1e-12)
+        base = m1 - slope * b1
+    else:
+        slope, base = m1 / b1, 0.0
+    b = b1
+    while base + slope * 2 * b <= budget:
+        b *= 2
+    return b
+
+
 def is_oom(e: BaseException) -> bool:
     msg = str(e)
     return any(s in msg for s in ("RESOURCE_EXHAUSTED", "Out of memory", "out of memory",
@@ -309,19 +372,13 @@ def main(argv=None) -> int:
     print(f"[bench_gpu] {nd} x {info['device']} ({info['platform']}), jax {jax.__version__}, "
           f"{info['dtype']}, {a.formulation}, {steps} steps/run", file=sys.stderr)
 
-    def measure(fn, args, batch):
+    def compile_fn(fn, args):
         t0 = time.perf_counter()
         compiled = fn.lower(*args).compile()
-        t_compile = time.perf_counter() - t0
-        mem = None
-        try:
-            ma = compiled.memory_analysis()
-            if ma is not None:
-                mem = {k: int(getattr(ma, k)) for k in (
-                    "argument_size_in_bytes", "output_size_in_bytes", "temp_size_in_bytes",
-                    "generated_code_size_in_bytes") if hasattr(ma, k)}
-        except Exception:  # noqa: BLE001 - not every backend implements it
-            mem = None
+        return compiled, time.perf_counter() - t0, memory_of(compiled)
+
+    def measure(fn, args, batch, pre=None):
+        compiled, t_compile, mem = pre if pre is not None else compile_fn(fn, args)
         hlo = compiled.as_text() or ""
         # Static instruction counts of the optimized program (every loop body once): how many
         # kernels (fusions, library and custom calls) a step launches, and the loops around them.
@@ -356,43 +413,38 @@ def main(argv=None) -> int:
                               f"{r['launches_per_step']:7.1f} launches/step  {k}", file=sys.stderr)
         return rec
 
-    largest = None
-    for batch in a.batches:
+    def layout(batch):
+        """``(chunk, None)``, or ``(None, why)`` when the batch cannot be laid out."""
         if batch % nd:
-            print(f"[bench_gpu] skip batch {batch}: not divisible by {nd} devices", file=sys.stderr)
-            continue
+            return None, f"not divisible by {nd} devices"
         per_dev = batch // nd
-        chunk = a.chunk if a.chunk else sim.default_chunk(batch, devices)
-        chunk = min(chunk, per_dev)
+        chunk = min(a.chunk if a.chunk else sim.default_chunk(batch, devices), per_dev)
         if per_dev % chunk:
-            print(f"[bench_gpu] skip batch {batch}: {per_dev} envs/device not a multiple of "
-                  f"chunk {chunk}", file=sys.stderr)
-            continue
+            return None, f"{per_dev} envs/device not a multiple of chunk {chunk}"
+        return chunk, None
+
+    def controlled_fn(batch, chunk):
+        inputs = sim.random_inputs(robot, batch, seed=0)
+        fn = sim.rollout_fn(ctrl, steps, (), chunk if chunk < batch // nd else None, devices)
+        return fn, sim.shard_args(devices, mx, inputs, ref), inputs
+
+    def run_batch(batch, chunk, pre=None):
+        """One row: controlled (and physics) measured at ``batch``; raises on out-of-memory.
+        ``pre``: ``(fn, args, inputs, compile_fn(fn, args))`` of the controlled rollout."""
         row = dict(batch=batch, chunk=chunk)
+        fn, args, inputs, comp = pre if pre is not None else (*controlled_fn(batch, chunk), None)
+        row["controlled"] = measure(fn, args, batch, comp)
+        if not a.skip_physics:
+            pfn = sim.batch_fn(physics_env, chunk if chunk < batch // nd else None, devices)
+            row["physics"] = measure(pfn, sim.shard_args(devices, mx, inputs), batch)
         try:
-            inputs = sim.random_inputs(robot, batch, seed=0)
-            fn = sim.rollout_fn(ctrl, steps, (), chunk if chunk < per_dev else None, devices)
-            row["controlled"] = measure(fn, sim.shard_args(devices, mx, inputs, ref), batch)
-            if not a.skip_physics:
-                pfn = sim.batch_fn(physics_env, chunk if chunk < per_dev else None, devices)
-                row["physics"] = measure(pfn, sim.shard_args(devices, mx, inputs), batch)
-            try:
-                stats = devices[0].memory_stats()
-            except Exception:  # noqa: BLE001 - CPU has none
-                stats = None
-            if stats:
-                row["memory_stats"] = {k: int(v) for k, v in stats.items()
-                                       if k in ("peak_bytes_in_use", "bytes_in_use",
-                                                "bytes_limit", "largest_alloc_size")}
-        except Exception as e:  # noqa: BLE001
-            if is_oom(e):
-                row["oom"] = str(e).splitlines()[0][:300]
-                info["results"].append(row)
-                print(f"[bench_gpu] batch {batch}: out of memory, stopping", file=sys.stderr)
-                break
-            raise
-        info["results"].append(row)
-        largest = batch
+            stats = devices[0].memory_stats()
+        except Exception:  # noqa: BLE001 - CPU has none
+            stats = None
+        if stats:
+            row["memory_stats"] = {k: int(v) for k, v in stats.items()
+                                   if k in ("peak_bytes_in_use", "bytes_in_use",
+                                            "bytes_limit", "largest_alloc_size")}
         c = row["controlled"]
         msg = (f"[bench_gpu] batch {batch}: controlled {c['env_steps_per_s']:.3g} env-steps/s "
                f"(full solves in {c.get('full_solve_frac', float('nan')):.2%} of env-steps; "
@@ -400,6 +452,68 @@ def main(argv=None) -> int:
         if "physics" in row:
             msg += f", physics {row['physics']['env_steps_per_s']:.3g}"
         print(msg, file=sys.stderr)
+        return row
+
+    largest, oom = None, False
+    for batch in a.batches:
+        chunk, why = layout(batch)
+        if why:
+            print(f"[bench_gpu] skip batch {batch}: {why}", file=sys.stderr)
+            continue
+        try:
+            row = run_batch(batch, chunk)
+        except Exception as e:  # noqa: BLE001
+            if not is_oom(e):
+                raise
+            info["results"].append(dict(batch=batch, chunk=chunk,
+                                        oom=str(e).splitlines()[0][:300]))
+            print(f"[bench_gpu] batch {batch}: out of memory, stopping", file=sys.stderr)
+            oom = True
+            break
+        info["results"].append(row)
+        largest = batch
+
+    if a.largest and not oom and largest is not None:
+        limit = device_memory_limit(devices[0], a.memory_limit)
+        fit = [(r["batch"], need_bytes(r["controlled"]["memory_analysis"]))
+               for r in info["results"] if "controlled" in r]
+        search = dict(limit_bytes=limit, measured=fit, tried=[])
+        info["largest_search"] = search
+        if limit is None or any(b is None for _, b in fit):
+            search["error"] = "no device memory limit or no memory analysis: pass --memory-limit"
+            print(f"[bench_gpu] --largest: {search['error']}", file=sys.stderr)
+        else:
+            cand = predict_largest(fit, 0.9 * limit)
+            search["predicted"] = cand
+            top = max(b for b, _ in fit)
+            while cand > top:
+                chunk, why = layout(cand)
+                need = pre = None
+                if not why:
+                    fn, args, inputs = controlled_fn(cand, chunk)
+                    try:
+                        comp = compile_fn(fn, args)
+                        need, pre = need_bytes(comp[2]), (fn, args, inputs, comp)
+                    except Exception as e:  # noqa: BLE001
+                        if not is_oom(e):
+                            raise
+                        why = "out of memory while compiling"
+                    if need is not None and need > 0.9 * limit:
+                        why, pre = f"needs {need / 2**20:.0f} MiB", None
+                search["tried"].append(dict(batch=cand, need_bytes=need, rejected=why))
+                if not why:
+                    try:
+                        info["results"].append(run_batch(cand, chunk, pre))
+                        largest = cand
+                        break
+                    except Exception as e:  # noqa: BLE001
+                        if not is_oom(e):
+                            raise
+                        search["tried"][-1]["rejected"] = "out of memory while running"
+                print(f"[bench_gpu] --largest: batch {cand} rejected "
+                      f"({search['tried'][-1]['rejected']})", file=sys.stderr)
+                cand //= 2
+        print(f"[bench_gpu] --largest: {largest}", file=sys.stderr)
     info["largest_batch_that_fit"] = largest
 
     hdr = (f"{'batch':>8} {'ctrl compile s':>14} {'ctrl steps/s':>13} {'phys compile s':>14} "

@@ -14,7 +14,7 @@
 #          its fixed polish rounds, issue #3; bench_gpu with kkt="fused" and physics in the
 #          same run, then the default, issue #6),
 #        kernels_baseline (kernels' baselines: qp.solve's ADMM on the same QPs, and
-#          bench_gpu --solver admm, which takes qp_kernel on a GPU).
+#          bench_gpu --solver admm, which takes qp_kernel on a GPU; then bench_gpu --largest).
 # The default and ADMM rollouts also print their kernel time by named scope (--trace).
 # Every step runs under its own `timeout` so that one slow step still leaves the others' JSON.
 # The GPU machine has no MuJoCo: see ../shared/gpu/README.md (wheels carried in .whl/). bench_qp's
@@ -100,6 +100,9 @@ case "$PHASE" in
         --json "$OUT/bench_qp_gpu_admm.json"
       step 110 bench_gpu_admm "${rollouts[@]}" --skip-physics --solver admm \
         --trace /tmp/trace_admm --json "$OUT/bench_gpu_admm.json"
+      # the largest batch that fits (default solver), from 262 144's compiled memory
+      step 200 bench_gpu_largest python3 scripts/bench_gpu.py --batches 65536,262144 --steps 20 \
+        --repeats 1 --skip-physics --largest --json "$OUT/bench_gpu_largest.json"
     fi
     ;;
   qp)

@@ -83,3 +83,25 @@ def test_kernel_breakdown_attributes_time_to_scopes(tmp_path):
     assert by["hqp.heavy"]["ns"] > by["hqp.light"]["ns"] > 0
     assert by["hqp.heavy"]["launches_per_step"] >= 1
     assert br["busy_ns"] >= by["hqp.heavy"]["ns"] and br["wall_s"] > 0
+
+
+def test_predict_largest_doubles_along_the_measured_memory_line():
+    # 1 MiB fixed + 1 KiB per env, measured at 1024 and 4096 envs
+    fit = [(1024, 2**20 + 1024 * 2**10), (4096, 2**20 + 4096 * 2**10)]
+    # budget 100 MiB: 1 MiB + b KiB <= 100 MiB  ->  b <= 101 376; powers of two times 4096
+    assert bench_gpu.predict_largest(fit, 100 * 2**20) == 65536
+    assert bench_gpu.predict_largest(fit, (1 + 65536 / 1024) * 2**20) == 65536  # on the line
+    assert bench_gpu.predict_largest(fit, (1 + 65536 / 1024) * 2**20 - 1) == 32768
+    # one point: through the origin; a budget below the measured batch keeps it (it ran)
+    assert bench_gpu.predict_largest([(100, 1000)], 4000) == 400
+    assert bench_gpu.predict_largest([(100, 1000)], 10) == 100
+
+
+def test_need_bytes_and_memory_limit():
+    mem = dict(argument_size_in_bytes=1, output_size_in_bytes=2, temp_size_in_bytes=4,
+               generated_code_size_in_bytes=8)
+    assert bench_gpu.need_bytes(mem) == 7
+    assert bench_gpu.need_bytes(None) is None
+    assert bench_gpu.need_bytes(dict(argument_size_in_bytes=1)) is None
+    assert bench_gpu.device_memory_limit(jax.devices("cpu")[0], 1.5) == 3 * 2**19
+    assert bench_gpu.device_memory_limit(jax.devices("cpu")[0], None) is None  # CPU: no stats
