@@ -14,7 +14,9 @@
 #          its fixed polish rounds, issue #3; bench_gpu with kkt="fused" and physics in the
 #          same run, then the default, issue #6),
 #        kernels_baseline (kernels' baselines: qp.solve's ADMM on the same QPs, and
-#          bench_gpu --solver admm, which takes qp_kernel on a GPU; then bench_gpu --largest).
+#          bench_gpu --solver admm, which takes qp_kernel on a GPU; then bench_gpu --largest),
+#        one (the default and ADMM rollouts with --trace, --largest and the corpus level's
+#          early stop, in one call of < 9.5 min).
 # The default and ADMM rollouts also print their kernel time by named scope (--trace).
 # Every step runs under its own `timeout` so that one slow step still leaves the others' JSON.
 # The GPU machine has no MuJoCo: see ../shared/gpu/README.md (wheels carried in .whl/). bench_qp's
@@ -104,6 +106,22 @@ case "$PHASE" in
       step 200 bench_gpu_largest python3 scripts/bench_gpu.py --batches 65536,262144 --steps 20 \
         --repeats 1 --skip-physics --largest --json "$OUT/bench_gpu_largest.json"
     fi
+    ;;
+  one)
+    # One call (< 9.5 min) when device time is short: the default and ADMM rollouts with their
+    # kernel breakdowns (issue #6's profile), the largest batch, the corpus level's early stop.
+    rollouts=(python3 scripts/bench_gpu.py --steps 100 --repeats 2 --batches 16384 --skip-physics)
+    step 100 bench_gpu_default "${rollouts[@]}" --trace /tmp/trace_default \
+      --json "$OUT/bench_gpu_default.json"
+    step 110 bench_gpu_admm "${rollouts[@]}" --solver admm --trace /tmp/trace_admm \
+      --json "$OUT/bench_gpu_admm.json"
+    step 190 bench_gpu_largest python3 scripts/bench_gpu.py --batches 65536,262144 --steps 20 \
+      --repeats 1 --skip-physics --largest --json "$OUT/bench_gpu_largest.json"
+    step 100 bench_qp_kernel python3 scripts/bench_qp.py --device gpu --dtype float32 \
+      --skip-sweep --source both --cascade-states 12 --formulations rhqp --kinds rhqp_level1 \
+      --n-problems 60 --refs '' --n-solves 500 --chunk 262144 \
+      --batch-kinds cascade_rhqp_level1,rhqp_level1 --solver kernel --batches 262144 \
+      --json "$OUT/bench_qp_gpu_kernel.json"
     ;;
   qp)
     step 270 bench_qp_admm python3 scripts/bench_qp.py --device gpu --dtype float32 --skip-sweep \
