@@ -286,20 +286,21 @@ def device_memory_limit(dev, override_mib: float | None) -> int | None:
         return None
 
 
-def predict_largest(fit: list[tuple[int, int]], budget: float) -> int:
-    """The largest ``b_max * 2**k`` (k >= 0) whose memory, on the line through the two largest
-    measured ``(batch, bytes)`` points (through the origin if one), stays within ``budget``;
-    ``b_max`` itself if even it does not (it ran, so it fits)."""
+def predict_largest(fit: list[tuple[int, int]], budget: float, max_factor: int = 256) -> int:
+    """The largest ``b_max * 2**k`` (0 <= k, ``2**k <= max_factor``) whose memory, on the line
+    through the two largest measured ``(batch, bytes)`` points (through the origin if one, or
+    if memory did not grow between them), stays within ``budget``; ``b_max`` itself if even it
+    does not (it ran, so it fits)."""
     fit = sorted(fit)
     (b1, m1) = fit[-1]
-    if len(fit) > 1 and fit[-2][0] < b1:
+    if len(fit) > 1 and fit[-2][0] < b1 and fit[-2][1] < m1:
         b0, m0 = fit[-2]
-        slope = max((m1 - m0) / (b1 - b0), 1e-12)
+        slope = (m1 - m0) / (b1 - b0)
         base = m1 - slope * b1
-    else:
-        slope, base = m1 / b1, 0.0
+    else:  # one point, or memory flat / falling between the two: through the origin
+        slope, base = max(m1, 1) / b1, 0.0
     b = b1
-    while base + slope * 2 * b <= budget:
+    while b < max_factor * b1 and base + slope * 2 * b <= budget:
         b *= 2
     return b
 
@@ -428,10 +429,11 @@ def main(argv=None) -> int:
         fn = sim.rollout_fn(ctrl, steps, (), chunk if chunk < batch // nd else None, devices)
         return fn, sim.shard_args(devices, mx, inputs, ref), inputs
 
-    def run_batch(batch, chunk, pre=None):
-        """One row: controlled (and physics) measured at ``batch``; raises on out-of-memory.
+    def run_batch(row, chunk, pre=None):
+        """Fills ``row`` (``batch``, ``chunk``): controlled (and physics) measured at its
+        batch; raises on out-of-memory, leaving what was measured in ``row``.
         ``pre``: ``(fn, args, inputs, compile_fn(fn, args))`` of the controlled rollout."""
-        row = dict(batch=batch, chunk=chunk)
+        batch = row["batch"]
         fn, args, inputs, comp = pre if pre is not None else (*controlled_fn(batch, chunk), None)
         row["controlled"] = measure(fn, args, batch, comp)
         if not a.skip_physics:
@@ -454,33 +456,49 @@ def main(argv=None) -> int:
         print(msg, file=sys.stderr)
         return row
 
+    def save():  # after every row: a run cut short by a timeout keeps what it measured
+        info["largest_batch_that_fit"] = largest
+        if a.json:
+            with open(a.json, "w") as f:
+                json.dump(info, f, indent=1)
+
     largest, oom = None, False
     for batch in a.batches:
         chunk, why = layout(batch)
         if why:
             print(f"[bench_gpu] skip batch {batch}: {why}", file=sys.stderr)
             continue
+        row = dict(batch=batch, chunk=chunk)
         try:
-            row = run_batch(batch, chunk)
+            run_batch(row, chunk)
         except Exception as e:  # noqa: BLE001
             if not is_oom(e):
                 raise
-            info["results"].append(dict(batch=batch, chunk=chunk,
-                                        oom=str(e).splitlines()[0][:300]))
+            row["oom"] = str(e).splitlines()[0][:300]
+            info["results"].append(row)
+            save()
             print(f"[bench_gpu] batch {batch}: out of memory, stopping", file=sys.stderr)
             oom = True
             break
         info["results"].append(row)
-        largest = batch
+        save()
+        largest = batch if largest is None else max(largest, batch)
 
-    if a.largest and not oom and largest is not None:
+    if a.largest and (oom or largest is None):
+        info["largest_search"] = dict(error="a listed batch ran out of memory" if oom else
+                                      "no listed batch ran")
+        print(f"[bench_gpu] --largest: skipped, {info['largest_search']['error']}",
+              file=sys.stderr)
+    elif a.largest:
         limit = device_memory_limit(devices[0], a.memory_limit)
         fit = [(r["batch"], need_bytes(r["controlled"]["memory_analysis"]))
                for r in info["results"] if "controlled" in r]
         search = dict(limit_bytes=limit, measured=fit, tried=[])
         info["largest_search"] = search
         if limit is None or any(b is None for _, b in fit):
-            search["error"] = "no device memory limit or no memory analysis: pass --memory-limit"
+            search["error"] = ("the device reports no memory limit: pass --memory-limit"
+                               if limit is None else "no compiled memory analysis on this "
+                               "backend")
             print(f"[bench_gpu] --largest: {search['error']}", file=sys.stderr)
         else:
             cand = predict_largest(fit, 0.9 * limit)
@@ -490,26 +508,31 @@ def main(argv=None) -> int:
                 chunk, why = layout(cand)
                 need = pre = None
                 if not why:
-                    fn, args, inputs = controlled_fn(cand, chunk)
                     try:
+                        fn, args, inputs = controlled_fn(cand, chunk)
                         comp = compile_fn(fn, args)
                         need, pre = need_bytes(comp[2]), (fn, args, inputs, comp)
                     except Exception as e:  # noqa: BLE001
                         if not is_oom(e):
                             raise
-                        why = "out of memory while compiling"
+                        why = "out of memory placing the inputs or compiling"
                     if need is not None and need > 0.9 * limit:
                         why, pre = f"needs {need / 2**20:.0f} MiB", None
                 search["tried"].append(dict(batch=cand, need_bytes=need, rejected=why))
                 if not why:
+                    row = dict(batch=cand, chunk=chunk)
                     try:
-                        info["results"].append(run_batch(cand, chunk, pre))
+                        info["results"].append(run_batch(row, chunk, pre))
                         largest = cand
+                        save()
                         break
                     except Exception as e:  # noqa: BLE001
                         if not is_oom(e):
                             raise
                         search["tried"][-1]["rejected"] = "out of memory while running"
+                        search["tried"][-1]["partial"] = {k: v for k, v in row.items()
+                                                          if k in ("controlled", "physics")}
+                fn = args = inputs = comp = pre = None  # free this candidate's buffers first
                 print(f"[bench_gpu] --largest: batch {cand} rejected "
                       f"({search['tried'][-1]['rejected']})", file=sys.stderr)
                 cand //= 2
@@ -532,9 +555,7 @@ def main(argv=None) -> int:
               f"{(p['env_steps_per_s'] / c['env_steps_per_s'] if p else float('nan')):>9.1f} "
               f"{(peak / 2**20 if peak else float('nan')):>9.0f}")
     print(f"largest batch that fit: {largest}")
-    if a.json:
-        with open(a.json, "w") as f:
-            json.dump(info, f, indent=1)
+    save()
     return 0
 
 

@@ -304,8 +304,15 @@ def add_references(problems: list[dict], dtype=np.float64) -> None:
         p["_xref"], p["_ref"] = _reference(p)
         if np.dtype(dtype) != np.float64:
             p["_rounded"] = rounded(p, dtype)
-            p["_xref_rounded"], _ = _reference(p["_rounded"])
+            p["_xref_rounded"], p["_ref_rounded"] = _reference(p["_rounded"])
             p["_ceiling_err"] = rel_error(p, p["_xref_rounded"], p["_xref"])
+
+
+def rounded_ok(p: dict) -> bool:
+    """Whether the rounded problem's reference solve succeeded (rounding can make a nearly
+    singular problem infeasible, or daqp and proxsuite fail on it)."""
+    return p["_ref_rounded"] in ("daqp", "proxsuite") and bool(np.all(np.isfinite(
+        p["_xref_rounded"])))
 
 
 def by_kind(problems: list[dict]) -> dict[str, list[dict]]:
@@ -509,12 +516,19 @@ def latency(kinds: dict, settings, dtype, dev, n_solves: int, refs, warmup: int 
         row["within_1e-6"] = share_within(errs, 1e-6)
         row["within_1e-9"] = share_within(errs, 1e-9)
         if "_rounded" in probs[0]:  # reduced precision: the solver's error apart from the data's
+            # (over the problems whose rounded reference solved; a failed one counts as a miss
+            # of the ceiling, and is reported)
+            okr = [rounded_ok(p) for p in probs]
             errs_r = [rel_error(p["_rounded"], np.asarray(s.x), p["_xref_rounded"])
-                      for p, s in zip(probs, sols, strict=True)]
+                      for p, s, k in zip(probs, sols, okr, strict=True) if k]
             row["within_1e-3"] = share_within(errs, 1e-3)
+            row["rounded_refs_failed"] = int(len(okr) - sum(okr))
             row["within_1e-3_of_rounded"] = share_within(errs_r, 1e-3)
-            row["median_rel_err_of_rounded"] = float(np.median(errs_r))
-            row["rounded_ceiling_1e-3"] = share_within([p["_ceiling_err"] for p in probs], 1e-3)
+            row["median_rel_err_of_rounded"] = (float(np.median(errs_r)) if errs_r
+                                                else math.nan)
+            row["rounded_ceiling_1e-3"] = share_within(
+                [p["_ceiling_err"] if k else math.inf for p, k in zip(probs, okr, strict=True)],
+                1e-3)
         if isinstance(settings, Kernel) and settings.early_stop:  # rounds run per QP (diagnostic)
             row["polish_rounds_run"] = polish_rounds_histogram(qps, settings)
         names, counts = np.unique([p["_ref"] for p in probs], return_counts=True)
@@ -711,12 +725,13 @@ def print_report(out: dict) -> None:
         print(f"\n{out['config']['dtype']} accuracy at 1e-3: ours vs the original problem's exact "
               "solution, ours vs the rounded problem's (the problem it was given), and the "
               "rounded problem's exact solution vs the original's (the data's ceiling)")
-        print(f"{'kind':28s} {'ours':>7s} {'ours/rnd':>8s} {'ceiling':>7s} {'med err/rnd':>11s}")
+        print(f"{'kind':28s} {'ours':>7s} {'ours/rnd':>8s} {'ceiling':>7s} {'med err/rnd':>11s} "
+              f"{'ref failed':>10s}")
         for kind, r in rows.items():
             print(f"{kind:28s} {100 * r['within_1e-3']:>6.1f}% "
                   f"{100 * r['within_1e-3_of_rounded']:>7.1f}% "
                   f"{100 * r['rounded_ceiling_1e-3']:>6.1f}% "
-                  f"{r['median_rel_err_of_rounded']:>11.1e}")
+                  f"{r['median_rel_err_of_rounded']:>11.1e} {r['rounded_refs_failed']:>10d}")
     if out.get("sweep"):
         print("\nADMM iterations needed (smallest budget of "
               f"{out['config']['sweep']} with the share within tolerance; '-' = none)")

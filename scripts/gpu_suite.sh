@@ -22,7 +22,7 @@
 # The GPU machine has no MuJoCo: see ../shared/gpu/README.md (wheels carried in .whl/). bench_qp's
 # references are daqp, else proxsuite, which it lacks too: `pip download --no-deps
 # --only-binary=:all: --python-version 3.12 --platform manylinux_2_28_x86_64 -d .whl daqp
-# proxsuite` before the qp / short / kernels phases.
+# proxsuite` before the qp / short / kernels / one phases.
 set -uo pipefail
 PHASE="$1"
 OUT="$2"

@@ -95,6 +95,12 @@ def test_predict_largest_doubles_along_the_measured_memory_line():
     # one point: through the origin; a budget below the measured batch keeps it (it ran)
     assert bench_gpu.predict_largest([(100, 1000)], 4000) == 400
     assert bench_gpu.predict_largest([(100, 1000)], 10) == 100
+    # memory flat or falling between the two points: through the origin, not a runaway
+    assert bench_gpu.predict_largest([(65536, 10**9), (262144, 10**9)], 4.5e9) == 1048576
+    assert bench_gpu.predict_largest([(65536, 2 * 10**9), (262144, 10**9)], 4.5e9) == 1048576
+    # a zero-byte point and a huge budget: capped at max_factor times the largest batch
+    assert bench_gpu.predict_largest([(4, 0)], 1e30) == 4 * 256
+    assert bench_gpu.predict_largest([(4, 10)], 1e30, max_factor=8) == 32
 
 
 def test_need_bytes_and_memory_limit():

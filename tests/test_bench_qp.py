@@ -43,13 +43,36 @@ def test_rounded_reference_separates_the_data_from_the_solver():
     assert ceiling > 5e-4  # ~1e4 x float32's eps: what rounding the data alone costs here
     np.testing.assert_allclose(ill["_ceiling_err"], ceiling, rtol=1e-6)
     assert well["_ceiling_err"] < 1e-6  # a well-conditioned problem loses ~eps only
-    for p in (ill, well):  # a solution is exact against its own problem
-        assert bench_qp.rel_error(p["_rounded"], p["_xref_rounded"], p["_xref_rounded"]) < 1e-15
-        np.testing.assert_array_equal(p["_rounded"]["A"],
-                                      p["A"].astype(np.float32).astype(np.float64))
+    assert bench_qp.rounded_ok(ill) and bench_qp.rounded_ok(well)
 
 
 def test_float64_adds_no_rounded_reference():
     p = _problem()
     bench_qp.add_references([p])
     assert "_rounded" not in p and "_ceiling_err" not in p
+
+
+def test_a_failed_rounded_reference_is_not_scored():
+    p = dict(_ref_rounded="proxsuite:primal infeasible", _xref_rounded=np.zeros(2))
+    assert not bench_qp.rounded_ok(p)
+    assert not bench_qp.rounded_ok(dict(_ref_rounded="daqp", _xref_rounded=np.array([np.nan])))
+
+
+def test_latency_reports_the_split_at_float32():
+    import jax
+
+    from hqp_jax import ipm
+
+    ill = _problem(1e-5, 5.5e-6)  # the rounding moves x by 2.4e-3
+    well = dict(_problem(), A=np.array([[1.0, 1.0], [1.0, -1.0]]))
+    bench_qp.add_references([ill, well], np.float32)
+    assert ill["_ceiling_err"] > 2e-3
+    row = bench_qp.latency({"t": [ill, well]}, ipm.IPMSettings(), np.float32,
+                           jax.devices("cpu")[0], 2, ())["t"]
+    assert row["rounded_refs_failed"] == 0
+    assert row["rounded_ceiling_1e-3"] == 0.5  # the ill-conditioned one cannot be had
+    # the well-conditioned one is solved; the ill one (condition ~1e5) is beyond float32
+    # arithmetic even for the data it was given
+    assert row["within_1e-3_of_rounded"] == 0.5
+    assert row["within_1e-3"] == 0.5
+    assert "realtime" not in row or row["realtime"] is None  # float64-only columns
