@@ -537,7 +537,6 @@ def main(argv=None) -> int:
                       f"({search['tried'][-1]['rejected']})", file=sys.stderr)
                 cand //= 2
         print(f"[bench_gpu] --largest: {largest}", file=sys.stderr)
-    info["largest_batch_that_fit"] = largest
 
     hdr = (f"{'batch':>8} {'ctrl compile s':>14} {'ctrl steps/s':>13} {'phys compile s':>14} "
            f"{'phys steps/s':>13} {'slowdown':>9} {'peak MiB':>9}")

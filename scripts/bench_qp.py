@@ -295,8 +295,9 @@ def add_references(problems: list[dict], dtype=np.float64) -> None:
     """``_xref`` (daqp, else proxsuite) and ``_ref`` (which) on every problem, in place.
 
     For a ``dtype`` other than float64 also ``_rounded`` (the problem rounded to ``dtype``),
-    ``_xref_rounded`` (its exact float64 solution) and ``_ceiling_err``: that solution's error
-    against ``_xref`` on the original problem: what an exact solver given the rounded data
+    ``_xref_rounded`` (its exact float64 solution; ``_ref_rounded`` which) and ``_ceiling_err``:
+    that solution's error against ``_xref`` on the original problem (inf where the rounded
+    reference failed, :func:`rounded_ok`): what an exact solver given the rounded data
     reaches, since no ``dtype`` solver sees the digits the rounding dropped.
     """
     for p in problems:
@@ -305,7 +306,8 @@ def add_references(problems: list[dict], dtype=np.float64) -> None:
         if np.dtype(dtype) != np.float64:
             p["_rounded"] = rounded(p, dtype)
             p["_xref_rounded"], p["_ref_rounded"] = _reference(p["_rounded"])
-            p["_ceiling_err"] = rel_error(p, p["_xref_rounded"], p["_xref"])
+            p["_ceiling_err"] = (rel_error(p, p["_xref_rounded"], p["_xref"])
+                                 if rounded_ok(p) else math.inf)
 
 
 def rounded_ok(p: dict) -> bool:
@@ -516,8 +518,8 @@ def latency(kinds: dict, settings, dtype, dev, n_solves: int, refs, warmup: int 
         row["within_1e-6"] = share_within(errs, 1e-6)
         row["within_1e-9"] = share_within(errs, 1e-9)
         if "_rounded" in probs[0]:  # reduced precision: the solver's error apart from the data's
-            # (over the problems whose rounded reference solved; a failed one counts as a miss
-            # of the ceiling, and is reported)
+            # (over the problems whose rounded reference solved; a failed one is reported, and
+            # its _ceiling_err is inf: a miss of the ceiling)
             okr = [rounded_ok(p) for p in probs]
             errs_r = [rel_error(p["_rounded"], np.asarray(s.x), p["_xref_rounded"])
                       for p, s, k in zip(probs, sols, okr, strict=True) if k]
@@ -526,9 +528,7 @@ def latency(kinds: dict, settings, dtype, dev, n_solves: int, refs, warmup: int 
             row["within_1e-3_of_rounded"] = share_within(errs_r, 1e-3)
             row["median_rel_err_of_rounded"] = (float(np.median(errs_r)) if errs_r
                                                 else math.nan)
-            row["rounded_ceiling_1e-3"] = share_within(
-                [p["_ceiling_err"] if k else math.inf for p, k in zip(probs, okr, strict=True)],
-                1e-3)
+            row["rounded_ceiling_1e-3"] = share_within([p["_ceiling_err"] for p in probs], 1e-3)
         if isinstance(settings, Kernel) and settings.early_stop:  # rounds run per QP (diagnostic)
             row["polish_rounds_run"] = polish_rounds_histogram(qps, settings)
         names, counts = np.unique([p["_ref"] for p in probs], return_counts=True)
