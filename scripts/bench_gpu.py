@@ -166,23 +166,53 @@ def scope_key(op_name: str | None, depth: int) -> str:
     return "/".join(parts[:depth]) if parts else "(outside hqp scopes)"
 
 
+def self_times(evs: list, nested_only_in_command_buffers: bool) -> float:
+    """Turns the durations of one trace line's events into self times, in place; returns the
+    line's busy time (the length of the union of its intervals) [ns].
+
+    ``evs``: ``[start_ns, end_ns, op, duration_ns]`` lists. An event wholly inside another
+    loses its duration from its parent's, so nothing counts twice: on the CPU a loop thunk's
+    body; with ``nested_only_in_command_buffers`` (GPU stream lines) only the kernels inside
+    a ``command_buffer*`` event, since other GPU kernels that overlap run concurrently or
+    overlap by timestamp jitter, and subtracting those had left negative self times (the
+    H100 breakdowns of 2026-12-21 before this rule: busy 89 ns per env-step summed that way,
+    459 ns as the union)."""
+    evs.sort(key=lambda e: (e[0], -e[1]))
+    stack, end, busy = [], -np.inf, 0.0
+    for e in evs:
+        busy += max(0.0, e[1] - max(e[0], end))
+        end = max(end, e[1])
+        while stack and stack[-1][1] <= e[0]:
+            stack.pop()
+        parent = stack[-1] if stack else None
+        if parent and e[1] <= parent[1] and (
+                not nested_only_in_command_buffers or parent[2].startswith("command_buffer")):
+            parent[3] -= e[3]
+        stack.append(e)
+    return busy
+
+
 def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
                      untraced_s: float | None = None, depth: int = 6) -> dict:
     """Device time of one ``run()`` by named scope, from a ``jax.profiler`` trace.
 
     Every kernel the device executed (GPU: the events on the ``/device:GPU:*`` planes' stream
     lines; CPU: the thunks with an ``hlo_op``) is attributed, through its ``hlo_op`` and the
-    optimized HLO's metadata, to the controller's ``hqp.*`` scopes. Returns per scope the summed
-    kernel time [ns], the same per env-step and the kernel launches per time step; plus the
-    busy total and the run's wall time, so that idle gaps (launch latency) show as their
-    difference. Times are self times: on the CPU a loop's thunk contains its body's, whose
-    time is taken out of the loop's (GPU kernels on a stream do not nest); with several
+    optimized HLO's metadata, to the controller's ``hqp.*`` scopes. GPU kernels without an
+    ``hlo_op`` (the cuBLAS / cuSOLVER kernels a custom call launches) are counted under
+    ``(library kernels: no hlo_op)``, by kernel name in ``library_top``. Returns per scope the
+    summed kernel time [ns], the same per env-step and the kernel launches per time step; plus
+    the busy time (the union of the kernels' intervals) and the run's wall time, so that idle
+    gaps (launch latency, host work) show as their difference. Times are self times: an event
+    that contains others on its line (a CPU loop thunk's body, a GPU command buffer's
+    kernels) loses theirs (other GPU kernels that overlap are concurrent); with several
     devices they are summed over them. ``untraced_s`` (the timed run's wall time) gives
     ``profiler_slowdown``. Caveats: on the CPU the profiler costs ~2 µs per thunk (measured on
     the dev box: the traced run 2.6× the untraced one), so there the figures overstate
     thunk-heavy scopes and rank them only roughly; read the launch counts. On a GPU the
-    kernel durations come from CUPTI and are not inflated, but XLA runs without command
-    buffers while profiling, so busy vs wall there describes kernel-by-kernel launches."""
+    kernel durations come from CUPTI and are not inflated; XLA's command buffers (CUDA graphs)
+    show as ``command_buffer_N`` events with no scope, so for a breakdown by scope run with
+    ``XLA_FLAGS=--xla_gpu_enable_command_buffer=`` (which changes the program's launches)."""
     import glob
 
     import jax
@@ -203,33 +233,28 @@ def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
     path = max(found, key=os.path.getmtime)
     pd = ProfileData.from_file(path)
     gpu = [pl for pl in pd.planes if pl.name.startswith("/device:GPU")]
-    by, unmatched = {}, {}
+    by, unmatched, library, busy = {}, {}, {}, 0.0
     for pl in gpu or [pl for pl in pd.planes if pl.name.startswith("/host:CPU")]:
         for line in pl.lines:
             if gpu and not line.name.startswith("Stream"):
                 continue  # derived lines ("XLA Ops", ...) repeat the stream's events
             evs = []
             for ev in line.events:
+                if ev.name.startswith("end:"):
+                    continue
                 op = dict(ev.stats).get("hlo_op")
-                if op is not None and not ev.name.startswith("end:"):
+                if op is None and gpu:  # a library kernel (cuBLAS, cuSOLVER) of a custom call
+                    library[ev.name] = library.get(ev.name, 0) + ev.duration_ns
+                    op = "(library kernels: no hlo_op)"
+                if op is not None:
                     evs.append([ev.start_ns, ev.end_ns, op, ev.duration_ns])
-            # self time: an event nested in another on the same line (a CPU loop thunk's
-            # body) is taken out of its parent's time, so nothing counts twice
-            evs.sort(key=lambda e: (e[0], -e[1]))
-            stack = []
-            for e in evs:
-                while stack and stack[-1][1] <= e[0]:
-                    stack.pop()
-                if stack:
-                    stack[-1][3] -= e[3]
-                stack.append(e)
+            busy += self_times(evs, nested_only_in_command_buffers=bool(gpu))
             for _, _, op, t_self in evs:
-                key = scope_key(scopes.get(op), depth)
-                if op not in scopes:
+                key = (op if op.startswith("(library") else scope_key(scopes.get(op), depth))
+                if op not in scopes and not op.startswith("(library"):
                     unmatched[op] = unmatched.get(op, 0) + t_self
                 t, n = by.get(key, (0.0, 0))
                 by[key] = (t + t_self, n + 1)
-    busy = sum(t for t, _ in by.values())
     n_env_steps = batch * steps
     rows = {k: dict(ns=t, ns_per_env_step=t / n_env_steps, launches_per_step=n / steps)
             for k, (t, n) in sorted(by.items(), key=lambda kv: -kv[1][0])}
@@ -238,7 +263,8 @@ def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
                 n_devices=len(gpu) or 1, busy_ns=busy, busy_ns_per_env_step=busy / n_env_steps,
                 wall_ns_per_env_step=1e9 * wall / n_env_steps, by_scope=rows,
                 unmatched_ns=sum(unmatched.values()),
-                unmatched_top=sorted(unmatched.items(), key=lambda kv: -kv[1])[:10])
+                unmatched_top=sorted(unmatched.items(), key=lambda kv: -kv[1])[:10],
+                library_top=sorted(library.items(), key=lambda kv: -kv[1])[:10])
 
 
 def quality(mt, steps):
@@ -412,6 +438,9 @@ def main(argv=None) -> int:
                     for k, r in br["by_scope"].items():
                         print(f"    {r['ns_per_env_step']:9.1f} ns  "
                               f"{r['launches_per_step']:7.1f} launches/step  {k}", file=sys.stderr)
+                    for k, t in br["library_top"][:5]:
+                        print(f"    {t / (batch * steps):9.1f} ns  library kernel {k[:90]}",
+                              file=sys.stderr)
         return rec
 
     def layout(batch):
@@ -481,8 +510,8 @@ def main(argv=None) -> int:
             oom = True
             break
         info["results"].append(row)
-        save()
         largest = batch if largest is None else max(largest, batch)
+        save()
 
     if a.largest and (oom or largest is None):
         info["largest_search"] = dict(error="a listed batch ran out of memory" if oom else

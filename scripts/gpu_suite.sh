@@ -16,7 +16,11 @@
 #        kernels_baseline (kernels' baselines: qp.solve's ADMM on the same QPs, and
 #          bench_gpu --solver admm, which takes qp_kernel on a GPU; then bench_gpu --largest),
 #        one (the default and ADMM rollouts with --trace, --largest and the corpus level's
-#          early stop, in one call of < 9.5 min).
+#          early stop, in one call of < 9.5 min),
+#        cmdbuf (the rollouts with while loops and conditionals in CUDA graphs, and --largest),
+#        breakdown (the kernel breakdown with command buffers off, at 16 384 and 65 536),
+#        busy (the breakdown again, busy time as the union of kernel intervals: 65 536 and
+#          16 384 with command buffers off, then on).
 # The default and ADMM rollouts also print their kernel time by named scope (--trace).
 # Every step runs under its own `timeout` so that one slow step still leaves the others' JSON.
 # The GPU machine has no MuJoCo: see ../shared/gpu/README.md (wheels carried in .whl/). bench_qp's
@@ -122,6 +126,48 @@ case "$PHASE" in
       --n-problems 60 --refs '' --n-solves 500 --chunk 262144 \
       --batch-kinds cascade_rhqp_level1,rhqp_level1 --solver kernel --batches 262144 \
       --json "$OUT/bench_qp_gpu_kernel.json"
+    ;;
+  cmdbuf)
+    # Whether the rollout's idle GPU time (busy 222 of 655 ns per env-step at 16 384, H100,
+    # 2026-12-21) is the host walking loop bodies: the default (physics in the same run), then
+    # the default and ADMM with while loops and conditionals inside CUDA graphs; then --largest
+    # from 262 144's compiled memory.
+    rollouts=(python3 scripts/bench_gpu.py --steps 100 --repeats 2 --batches 16384)
+    cb="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+    step 150 base "${rollouts[@]}" --json "$OUT/base.json"
+    XLA_FLAGS="$cb" step 110 cb_default "${rollouts[@]}" --skip-physics --json "$OUT/cb_default.json"
+    XLA_FLAGS="$cb" step 100 cb_admm "${rollouts[@]}" --skip-physics --solver admm \
+      --json "$OUT/cb_admm.json"
+    step 200 largest python3 scripts/bench_gpu.py --batches 262144 --steps 20 --repeats 1 \
+      --skip-physics --largest --json "$OUT/largest.json"
+    ;;
+  breakdown)
+    # The kernel breakdown by hqp.* scope with command buffers off (so that every kernel maps to
+    # its HLO op, none to an opaque command_buffer_N): the default at 16 384 and 65 536 (physics
+    # in the same run) and ADMM at 65 536.
+    nocb="--xla_gpu_enable_command_buffer="
+    XLA_FLAGS="$nocb" step 110 nocb_16k python3 scripts/bench_gpu.py --batches 16384 --steps 100 \
+      --repeats 2 --skip-physics --trace /tmp/t16 --json "$OUT/nocb_16k.json"
+    XLA_FLAGS="$nocb" step 170 nocb_64k python3 scripts/bench_gpu.py --batches 65536 --steps 20 \
+      --repeats 2 --trace /tmp/t64 --json "$OUT/nocb_64k.json"
+    XLA_FLAGS="$nocb" step 120 nocb_64k_admm python3 scripts/bench_gpu.py --batches 65536 \
+      --steps 20 --repeats 2 --skip-physics --solver admm --trace /tmp/t64a \
+      --json "$OUT/nocb_64k_admm.json"
+    ;;
+  busy)
+    # breakdown's traces again with busy time as the union of the kernels' intervals (breakdown
+    # had subtracted overlapping GPU kernels as if nested): the default at 65 536 and 16 384
+    # with command buffers off, then on.
+    XLA_FLAGS="--xla_gpu_enable_command_buffer=" step 100 busy_nocb_64k python3 \
+      scripts/bench_gpu.py --batches 65536 --steps 20 --repeats 2 --skip-physics \
+      --trace /tmp/l64n --json "$OUT/busy_nocb_64k.json"
+    XLA_FLAGS="--xla_gpu_enable_command_buffer=" step 100 busy_nocb_16k python3 \
+      scripts/bench_gpu.py --batches 16384 --steps 100 --repeats 2 --skip-physics \
+      --trace /tmp/l16n --json "$OUT/busy_nocb_16k.json"
+    step 100 busy_cb_64k python3 scripts/bench_gpu.py --batches 65536 --steps 20 --repeats 2 \
+      --skip-physics --trace /tmp/l64 --json "$OUT/busy_cb_64k.json"
+    step 100 busy_cb_16k python3 scripts/bench_gpu.py --batches 16384 --steps 100 --repeats 2 \
+      --skip-physics --trace /tmp/l16 --json "$OUT/busy_cb_16k.json"
     ;;
   qp)
     step 270 bench_qp_admm python3 scripts/bench_qp.py --device gpu --dtype float32 --skip-sweep \

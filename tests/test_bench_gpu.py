@@ -111,3 +111,18 @@ def test_need_bytes_and_memory_limit():
     assert bench_gpu.need_bytes(dict(argument_size_in_bytes=1)) is None
     assert bench_gpu.device_memory_limit(jax.devices("cpu")[0], 1.5) == 3 * 2**19
     assert bench_gpu.device_memory_limit(jax.devices("cpu")[0], None) is None  # CPU: no stats
+
+
+def test_self_times_union_and_nesting():
+    # CPU: a loop thunk [0, 10) with its body [2, 5) inside; then [12, 14)
+    evs = [[0, 10, "loop", 10], [2, 5, "body", 3], [12, 14, "after", 2]]
+    assert bench_gpu.self_times(evs, nested_only_in_command_buffers=False) == 12
+    assert {e[2]: e[3] for e in evs} == {"loop": 7, "body": 3, "after": 2}
+    # GPU: two kernels that overlap by jitter keep their durations (busy is the union); a
+    # command buffer loses the kernels inside it
+    evs = [[0, 10, "fusion.1", 10], [9, 12, "fusion.2", 3], [2, 4, "fusion.3", 2],
+           [20, 30, "command_buffer_7", 10], [21, 25, "fusion.4", 4]]
+    assert bench_gpu.self_times(evs, nested_only_in_command_buffers=True) == 22
+    t = {e[2]: e[3] for e in evs}
+    assert t["fusion.1"] == 10 and t["fusion.2"] == 3 and t["fusion.3"] == 2
+    assert t["command_buffer_7"] == 6 and t["fusion.4"] == 4
