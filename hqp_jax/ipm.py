@@ -61,7 +61,9 @@ class IPMSettings:
 
     Attributes:
         iters: Newton iterations (fixed, Python int >= 1).
-        tol: relative residual / gap below which the state is frozen.
+        tol: relative residual / gap below which the state is frozen (float64).
+        tol_float32: the same in float32, where round-off keeps the residuals above ~1e-7
+            of the data's scale.
         delta: relative proximal regularization of the reduced Newton matrix.
         step: fraction of the step to the boundary (0 < step < 1).
         eps_abs, eps_rel: tolerances of the SOLVED status (OSQP's definitions, unscaled).
@@ -80,6 +82,7 @@ class IPMSettings:
 
     iters: int = 50
     tol: float = 1e-13
+    tol_float32: float = 1e-8
     delta: float = 1e-12
     step: float = 0.99
     eps_abs: float = 1e-7
@@ -93,7 +96,7 @@ class IPMSettings:
             raise ValueError(f"IPMSettings.polish must be a bool, got {self.polish!r}")
         if not isinstance(self.iters, int) or isinstance(self.iters, bool) or self.iters < 1:
             raise ValueError(f"IPMSettings.iters must be a Python int >= 1, got {self.iters!r}")
-        for name in ("tol", "delta", "eps_prim_inf"):
+        for name in ("tol", "tol_float32", "delta", "eps_prim_inf"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"IPMSettings.{name} must be > 0, got {getattr(self, name)!r}")
         for name in ("eps_abs", "eps_rel"):
@@ -113,7 +116,7 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
     n, m = q.shape[0], l.shape[0]
     dtype = q.dtype
     f64 = jnp.finfo(dtype).bits >= 64
-    tol = settings.tol if f64 else max(settings.tol, 1e-6)
+    tol = settings.tol if f64 else max(settings.tol, settings.tol_float32)
     l_fin = l > -INF_BOUND
     u_fin = u < INF_BOUND
     if eq_rows is None:

@@ -136,6 +136,34 @@ def test_ipm_polished_corpus_against_exact(corpus):
     assert np.mean(pol) >= 0.5 and np.all(err[pol] <= 1e-6), (np.mean(pol), err[pol].max())
 
 
+@pytest.mark.timeout(300)
+def test_ipm_float32_level1_corpus_within_1e3(corpus):
+    """float32 interior point + polish on the corpus's level-1 kinds (210 QPs, where rounding
+    the data to float32 costs nothing: their rounded problems' exact solutions are all within
+    1e-3 of the originals'), against DAQP's float64 solution: measured 197 of 210 within 1e-3
+    relative (93.8 %), asserted >= 92 %. With the state frozen at a 1e-6 residual
+    (``tol_float32=1e-6``, the rule before session 22) it was 181 (86.2 %): the iterate
+    stopped before its multipliers and slacks separated, and the polish's active set was
+    wrong (docs/results/probe_f32_identification_s21.txt)."""
+    from hqp_jax import ipm
+
+    C, refs = corpus
+    solve = jax.jit(lambda Q: ipm.solve(Q, ipm.IPMSettings()))
+    errs = []
+    for p, (xr, _, st) in zip(C, refs, strict=True):
+        if p["kind"] not in ("rhqp_level1", "hqp_level1"):
+            continue
+        assert st == "solved"
+        x = np.asarray(solve(_qp(p, jnp.float32)).x)
+        assert x.dtype == np.float32 and np.all(np.isfinite(x))
+        errs.append(_rel(x, xr))
+    errs = np.array(errs)
+    print(f"\n[ipm float32] level-1 kinds: {np.mean(errs <= 1e-3):.3f} within 1e-3 of "
+          f"{len(errs)}, median error {np.median(errs):.1e}")
+    assert len(errs) == 210
+    assert np.mean(errs <= 1e-3) >= 0.92, np.mean(errs <= 1e-3)
+
+
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("mode", ["unrolled", "implicit"])
 def test_ipm_polish_gradients_vs_finite_differences(mode):
