@@ -62,8 +62,14 @@ class IPMSettings:
     Attributes:
         iters: Newton iterations (fixed, Python int >= 1).
         tol: relative residual / gap below which the state is frozen (float64).
-        tol_float32: the same in float32, where round-off keeps the residuals above ~1e-7
-            of the data's scale.
+        tol_float32: the same in float32 (default 1e-8; it was a fixed 1e-6 before session
+            22). Frozen at 1e-6 the float32 iterate had not yet told active rows from
+            inactive ones, so the polish took a wrong active set: on the corpus's level-1
+            kinds 181 of 210 QPs within 1e-3 at 1e-6, 198 at 1e-8. Below 1e-6 the
+            iterations move the values but not the unrolled derivative (it is held at the
+            1e-6 point). In float32 use ``grad="implicit"``: unrolled float32 derivatives
+            overflow on many of these problems (non-finite on 12 of 20 rhqp level-1 QPs; 9
+            of 20 frozen at 1e-6; implicit: 0, within 7e-4 of float64).
         delta: relative proximal regularization of the reduced Newton matrix.
         step: fraction of the step to the boundary (0 < step < 1).
         eps_abs, eps_rel: tolerances of the SOLVED status (OSQP's definitions, unscaled).
@@ -117,6 +123,7 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
     dtype = q.dtype
     f64 = jnp.finfo(dtype).bits >= 64
     tol = settings.tol if f64 else max(settings.tol, settings.tol_float32)
+    hold = tol < 1e-6  # float32 past 1e-6: values move on, the derivative is held (body)
     l_fin = l > -INF_BOUND
     u_fin = u < INF_BOUND
     if eq_rows is None:
@@ -151,7 +158,10 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
     fe_k = Sel @ fe
     nu = jnp.zeros(k_eq, dtype)
 
-    def residuals(x, s_u, s_l, z_u, z_l, nu):
+    data = (Pn, qn, An, lf, uf)
+
+    def residuals(x, s_u, s_l, z_u, z_l, nu, D=data):
+        Pn, qn, An, lf, uf = D
         Ax = An @ x
         rd = Pn @ x + qn + An.T @ (z_u - z_l + fe * (Sel.T @ nu))
         rpu = fu * (Ax + s_u - uf)
@@ -159,7 +169,7 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
         re = Sel @ (fe * (Ax - lf))
         return rd, rpu, rpl, re
 
-    def newton(x, s_u, s_l, z_u, z_l, rd, rpu, rpl, re, rcu, rcl, chol, S_chol):
+    def newton(x, s_u, s_l, z_u, z_l, rd, rpu, rpl, re, rcu, rcl, chol, S_chol, An):
         # Δz = w (G Δx) + (z r_p − r_c) / s ; H Δx + Eᵀ Δν = −r_d − Gᵀ((z r_p − r_c)/s)
         tu = fu * (z_u * rpu - rcu) / s_u
         tl = fl * (z_l * rpl - rcl) / s_l
@@ -184,14 +194,24 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
         return jnp.minimum(1.0, jnp.min(ratio, initial=jnp.inf))
 
     def body(_, st):
-        x_, s_u_, s_l_, z_u_, z_l_, nu_, done = st
+        x_, s_u_, s_l_, z_u_, z_l_, nu_, done, held = st
         # Once frozen, the step below is computed on a benign stand-in (s = z = 1) and
         # discarded: on the converged state itself (s or z at the 1e-60 floor) its derivative
         # overflows, and reverse mode multiplies that by the zero cotangent of the discarded
         # branch — NaN (the double-where rule). Forward values are unchanged.
-        x, nu = x_, nu_
-        s_u, s_l, z_u, z_l = (jnp.where(done, 1.0, v) for v in (s_u_, s_l_, z_u_, z_l_))
-        rd, rpu, rpl, re = residuals(x, s_u, s_l, z_u, z_l, nu)
+        # ``held`` (float32 with tol_float32 < 1e-6 only): past the 1e-6 point the iterations
+        # still move the values but no longer the derivative — their inputs are stop-gradient
+        # copies (a select drops whatever their linearization gives) and their outputs carry
+        # the held state's tangent. Unrolled float32 derivatives through those last, nearly
+        # singular Newton steps overflowed (19 of 20 level-1 problems vs 9 frozen at 1e-6).
+        ins = (x_, s_u_, s_l_, z_u_, z_l_, nu_, *data)
+        if hold:  # the problem's data too: the step's linearization reaches q, P, A, l, u
+            ins = tuple(jnp.where(held, lax.stop_gradient(v), v) for v in ins)
+        x, s_u, s_l, z_u, z_l, nu = ins[:6]
+        D = ins[6:]
+        Pn, _, An, _, _ = D
+        s_u, s_l, z_u, z_l = (jnp.where(done, 1.0, v) for v in (s_u, s_l, z_u, z_l))
+        rd, rpu, rpl, re = residuals(x, s_u, s_l, z_u, z_l, nu, D)
         gap = (jnp.sum(fu * s_u * z_u) + jnp.sum(fl * s_l * z_l)) / n_ineq
         w = fu * z_u / s_u + fl * z_l / s_l
         H = Pn + An.T @ (w[:, None] * An)
@@ -210,7 +230,7 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
             S_chol = cho_factor(0.5 * (S + S.T), lower=True)
         # Predictor (affine scaling).
         aff = newton(x, s_u, s_l, z_u, z_l, rd, rpu, rpl, re, s_u * z_u * fu, s_l * z_l * fl,
-                     chol, S_chol)
+                     chol, S_chol, An)
         _, dsu_a, dsl_a, dzu_a, dzl_a, _ = aff
         a_aff = jnp.minimum(
             jnp.minimum(max_step(s_u, dsu_a, fu), max_step(s_l, dsl_a, fl)),
@@ -225,7 +245,7 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
         rcu = fu * (s_u * z_u + dsu_a * dzu_a - sigma * gap)
         rcl = fl * (s_l * z_l + dsl_a * dzl_a - sigma * gap)
         dx, dsu, dsl, dzu, dzl, dnu = newton(x, s_u, s_l, z_u, z_l, rd, rpu, rpl, re, rcu, rcl,
-                                            chol, S_chol)
+                                            chol, S_chol, An)
         a = jnp.minimum(1.0, settings.step * jnp.minimum(
             jnp.minimum(max_step(s_u, dsu, fu), max_step(s_l, dsl, fl)),
             jnp.minimum(max_step(z_u, dzu, fu), max_step(z_l, dzl, fl)),
@@ -236,18 +256,22 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
                jnp.maximum(new[3], _FLOOR), jnp.maximum(new[4], _FLOOR), new[5])
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in new]))
         keep = done | ~finite
-        new = tuple(jnp.where(keep, o, v) for o, v in zip((x_, s_u_, s_l_, z_u_, z_l_, nu_),
-                                                           new, strict=True))
-        rd2, rpu2, rpl2, re2 = residuals(*new)
+        old = (x_, s_u_, s_l_, z_u_, z_l_, nu_)
+        new = tuple(jnp.where(keep, o, v) for o, v in zip(old, new, strict=True))
+        if hold:
+            new = tuple(jnp.where(held, o + lax.stop_gradient(v - o), v)
+                        for o, v in zip(old, new, strict=True))
+        rd2, rpu2, rpl2, re2 = residuals(*new, D)
         gap2 = (jnp.sum(fu * new[1] * new[3]) + jnp.sum(fl * new[2] * new[4])) / n_ineq
-        scale = 1.0 + qpmod._inf_norm(qn) + qpmod._inf_norm(new[0])
+        scale = 1.0 + qpmod._inf_norm(D[1]) + qpmod._inf_norm(new[0])
         res = jnp.maximum(jnp.maximum(qpmod._inf_norm(rd2), qpmod._inf_norm(rpu2)),
                           jnp.maximum(qpmod._inf_norm(rpl2), qpmod._inf_norm(re2)))
         conv = (res <= tol * scale) & (gap2 <= tol * scale)
-        return (*new, done | conv | ~finite)
+        held = held | ((res <= 1e-6 * scale) & (gap2 <= 1e-6 * scale)) if hold else held
+        return (*new, done | conv | ~finite, held)
 
-    st = (x0, s_u, s_l, z_u, z_l, nu, jnp.zeros((), bool))
-    x, s_u, s_l, z_u, z_l, nu, _ = lax.fori_loop(0, settings.iters, body, st)
+    st = (x0, s_u, s_l, z_u, z_l, nu, jnp.zeros((), bool), jnp.zeros((), bool))
+    x, s_u, s_l, z_u, z_l, nu, _, _ = lax.fori_loop(0, settings.iters, body, st)
     # Back to the caller's scaling: y = ŷ r / c.
     y = (z_u - z_l + fe * (Sel.T @ nu)) * r / c
 

@@ -164,6 +164,38 @@ def test_ipm_float32_level1_corpus_within_1e3(corpus):
     assert np.mean(errs <= 1e-3) >= 0.92, np.mean(errs <= 1e-3)
 
 
+@pytest.mark.timeout(300)
+def test_ipm_float32_implicit_gradients_finite(corpus):
+    """float32 gradients of the interior point's solution, ``grad="implicit"`` (the mode to use
+    in float32), on the first 20 rhqp level-1 corpus QPs: all finite, and within 1e-2
+    relative (2-norm) of the float64 implicit gradient of the same problems (measured median
+    4.5e-6, max 7.1e-4). ``grad="unrolled"`` in float32 is not reliable on these problems:
+    non-finite on 9 of 20 with the state frozen at 1e-6, 12 of 20 with the default
+    ``tol_float32=1e-8`` (session 22's note)."""
+    from hqp_jax import ipm
+
+    C, _ = corpus
+    probs = [p for p in C if p["kind"] == "rhqp_level1"][:20]
+
+    def grad_fn(dtype):
+        st = ipm.IPMSettings(grad="implicit")
+        return jax.jit(jax.grad(
+            lambda q, Q: jnp.sum(ipm.solve(Q._replace(q=q), st).x ** 2)))
+
+    g32, g64 = grad_fn(jnp.float32), grad_fn(jnp.float64)
+    rel = []
+    for p in probs:
+        Q32, Q64 = _qp(p, jnp.float32), _qp(p, jnp.float64)
+        a = np.asarray(g32(Q32.q, Q32), np.float64)
+        b = np.asarray(g64(Q64.q, Q64))
+        assert np.all(np.isfinite(a)), p["kind"]
+        rel.append(np.linalg.norm(a - b) / max(1.0, np.linalg.norm(b)))
+    rel = np.array(rel)
+    print(f"\n[ipm float32 implicit grad] median rel diff vs float64 {np.median(rel):.1e}, "
+          f"max {rel.max():.1e}")
+    assert np.all(rel <= 1e-2), rel
+
+
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("mode", ["unrolled", "implicit"])
 def test_ipm_polish_gradients_vs_finite_differences(mode):
