@@ -166,30 +166,39 @@ def scope_key(op_name: str | None, depth: int) -> str:
     return "/".join(parts[:depth]) if parts else "(outside hqp scopes)"
 
 
+def interval_union(ivs) -> float:
+    """Length of the union of ``(start, end)`` intervals."""
+    total, end = 0.0, -np.inf
+    for a, b in sorted(ivs):
+        total += max(0.0, b - max(a, end))
+        end = max(end, b)
+    return total
+
+
 def self_times(evs: list, nested_only_in_command_buffers: bool) -> float:
     """Turns the durations of one trace line's events into self times, in place; returns the
     line's busy time (the length of the union of its intervals) [ns].
 
     ``evs``: ``[start_ns, end_ns, op, duration_ns]`` lists. An event wholly inside another
-    loses its duration from its parent's, so nothing counts twice: on the CPU a loop thunk's
-    body; with ``nested_only_in_command_buffers`` (GPU stream lines) only the kernels inside
-    a ``command_buffer*`` event, since other GPU kernels that overlap run concurrently or
-    overlap by timestamp jitter, and subtracting those had left negative self times (the
-    H100 breakdowns of 2026-12-21 before this rule: busy 89 ns per env-step summed that way,
-    459 ns as the union)."""
+    loses its duration from the innermost event that contains it, so nothing counts twice: on
+    the CPU a loop thunk's body; with ``nested_only_in_command_buffers`` (GPU stream lines)
+    only the kernels inside a ``command_buffer*`` event (the innermost one containing them),
+    since other GPU kernels that overlap run concurrently or overlap by timestamp jitter, and
+    subtracting those had left negative self times (the H100 breakdowns of 2026-12-21 before
+    this rule: busy 89 ns per env-step summed that way, 459 ns as the union). Self times are
+    clamped at 0."""
     evs.sort(key=lambda e: (e[0], -e[1]))
-    stack, end, busy = [], -np.inf, 0.0
+    stack = []
     for e in evs:
-        busy += max(0.0, e[1] - max(e[0], end))
-        end = max(end, e[1])
         while stack and stack[-1][1] <= e[0]:
             stack.pop()
-        parent = stack[-1] if stack else None
-        if parent and e[1] <= parent[1] and (
-                not nested_only_in_command_buffers or parent[2].startswith("command_buffer")):
-            parent[3] -= e[3]
+        for parent in reversed(stack):  # the innermost event that contains e
+            if parent[1] >= e[1] and (not nested_only_in_command_buffers
+                                      or parent[2].startswith("command_buffer")):
+                parent[3] = max(0.0, parent[3] - e[3])
+                break
         stack.append(e)
-    return busy
+    return interval_union((e[0], e[1]) for e in evs)
 
 
 def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
@@ -235,6 +244,7 @@ def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
     gpu = [pl for pl in pd.planes if pl.name.startswith("/device:GPU")]
     by, unmatched, library, busy = {}, {}, {}, 0.0
     for pl in gpu or [pl for pl in pd.planes if pl.name.startswith("/host:CPU")]:
+        plane_ivs = []  # GPU busy: the union over the plane's stream lines
         for line in pl.lines:
             if gpu and not line.name.startswith("Stream"):
                 continue  # derived lines ("XLA Ops", ...) repeat the stream's events
@@ -248,13 +258,16 @@ def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
                     op = "(library kernels: no hlo_op)"
                 if op is not None:
                     evs.append([ev.start_ns, ev.end_ns, op, ev.duration_ns])
-            busy += self_times(evs, nested_only_in_command_buffers=bool(gpu))
+            line_busy = self_times(evs, nested_only_in_command_buffers=bool(gpu))
+            plane_ivs += [(e[0], e[1]) for e in evs]
+            busy += 0.0 if gpu else line_busy  # CPU: per thread, summed
             for _, _, op, t_self in evs:
                 key = (op if op.startswith("(library") else scope_key(scopes.get(op), depth))
                 if op not in scopes and not op.startswith("(library"):
                     unmatched[op] = unmatched.get(op, 0) + t_self
                 t, n = by.get(key, (0.0, 0))
                 by[key] = (t + t_self, n + 1)
+        busy += interval_union(plane_ivs) if gpu else 0.0  # GPU: per device, over its streams
     n_env_steps = batch * steps
     rows = {k: dict(ns=t, ns_per_env_step=t / n_env_steps, launches_per_step=n / steps)
             for k, (t, n) in sorted(by.items(), key=lambda kv: -kv[1][0])}

@@ -128,8 +128,9 @@ case "$PHASE" in
       --json "$OUT/bench_qp_gpu_kernel.json"
     ;;
   cmdbuf)
-    # Whether the rollout's idle GPU time (busy 222 of 655 ns per env-step at 16 384, H100,
-    # 2026-12-21) is the host walking loop bodies: the default (physics in the same run), then
+    # Whether the host walking loop bodies limits the rollout (asked when a faulty breakdown
+    # showed the GPU mostly idle; with busy as the union of kernel intervals it is not, H100,
+    # 2026-12-21): the default (physics in the same run), then
     # the default and ADMM with while loops and conditionals inside CUDA graphs; then --largest
     # from 262 144's compiled memory.
     rollouts=(python3 scripts/bench_gpu.py --steps 100 --repeats 2 --batches 16384)

@@ -126,3 +126,13 @@ def test_self_times_union_and_nesting():
     t = {e[2]: e[3] for e in evs}
     assert t["fusion.1"] == 10 and t["fusion.2"] == 3 and t["fusion.3"] == 2
     assert t["command_buffer_7"] == 6 and t["fusion.4"] == 4
+
+
+def test_self_times_innermost_command_buffer_and_union():
+    # two kernels inside a command buffer, the second overlapping the first by jitter: both
+    # come out of the command buffer (not the second out of the first)
+    evs = [[20, 30, "command_buffer_7", 10], [21, 25, "fusion.1", 4], [24, 27, "fusion.2", 3]]
+    assert bench_gpu.self_times(evs, nested_only_in_command_buffers=True) == 10
+    t = {e[2]: e[3] for e in evs}
+    assert t == {"command_buffer_7": 3, "fusion.1": 4, "fusion.2": 3}
+    assert bench_gpu.interval_union([(0, 10), (5, 12), (20, 21)]) == 13
