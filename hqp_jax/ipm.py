@@ -53,6 +53,7 @@ from hqp_jax.qp import (
 )
 
 _FLOOR = 1e-60  # lower bound of slacks, multipliers and the gap (far above subnormals)
+_HOLD = 1e-6  # float32: past this residual and gap the unrolled derivative is held (body)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,7 +124,7 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
     dtype = q.dtype
     f64 = jnp.finfo(dtype).bits >= 64
     tol = settings.tol if f64 else max(settings.tol, settings.tol_float32)
-    hold = tol < 1e-6  # float32 past 1e-6: values move on, the derivative is held (body)
+    hold = tol < _HOLD  # float32 past _HOLD: values move on, the derivative is held (body)
     l_fin = l > -INF_BOUND
     u_fin = u < INF_BOUND
     if eq_rows is None:
@@ -267,7 +268,7 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
         res = jnp.maximum(jnp.maximum(qpmod._inf_norm(rd2), qpmod._inf_norm(rpu2)),
                           jnp.maximum(qpmod._inf_norm(rpl2), qpmod._inf_norm(re2)))
         conv = (res <= tol * scale) & (gap2 <= tol * scale)
-        held = held | ((res <= 1e-6 * scale) & (gap2 <= 1e-6 * scale)) if hold else held
+        held = held | ((res <= _HOLD * scale) & (gap2 <= _HOLD * scale)) if hold else held
         return (*new, done | conv | ~finite, held)
 
     st = (x0, s_u, s_l, z_u, z_l, nu, jnp.zeros((), bool), jnp.zeros((), bool))

@@ -166,6 +166,9 @@ def scope_key(op_name: str | None, depth: int) -> str:
     return "/".join(parts[:depth]) if parts else "(outside hqp scopes)"
 
 
+LIBRARY = "(library kernels: no hlo_op)"  # GPU kernels a custom call launches (cuBLAS, ...)
+
+
 def interval_union(ivs) -> float:
     """Length of the union of ``(start, end)`` intervals."""
     total, end = 0.0, -np.inf
@@ -255,15 +258,15 @@ def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
                 op = dict(ev.stats).get("hlo_op")
                 if op is None and gpu:  # a library kernel (cuBLAS, cuSOLVER) of a custom call
                     library[ev.name] = library.get(ev.name, 0) + ev.duration_ns
-                    op = "(library kernels: no hlo_op)"
+                    op = LIBRARY
                 if op is not None:
                     evs.append([ev.start_ns, ev.end_ns, op, ev.duration_ns])
             line_busy = self_times(evs, nested_only_in_command_buffers=bool(gpu))
             plane_ivs += [(e[0], e[1]) for e in evs]
             busy += 0.0 if gpu else line_busy  # CPU: per thread, summed
             for _, _, op, t_self in evs:
-                key = (op if op.startswith("(library") else scope_key(scopes.get(op), depth))
-                if op not in scopes and not op.startswith("(library"):
+                key = op if op == LIBRARY else scope_key(scopes.get(op), depth)
+                if op not in scopes and op != LIBRARY:
                     unmatched[op] = unmatched.get(op, 0) + t_self
                 t, n = by.get(key, (0.0, 0))
                 by[key] = (t + t_self, n + 1)

@@ -18,9 +18,8 @@
 #        one (the default and ADMM rollouts with --trace, --largest and the corpus level's
 #          early stop, in one call of < 9.5 min),
 #        cmdbuf (the rollouts with while loops and conditionals in CUDA graphs, and --largest),
-#        breakdown (the kernel breakdown with command buffers off, at 16 384 and 65 536),
-#        busy (the breakdown again, busy time as the union of kernel intervals: 65 536 and
-#          16 384 with command buffers off, then on).
+#        breakdown (the kernel breakdown with command buffers off at 65 536 and 16 384, and
+#          ADMM's; then the default with them on).
 # The default and ADMM rollouts also print their kernel time by named scope (--trace).
 # Every step runs under its own `timeout` so that one slow step still leaves the others' JSON.
 # The GPU machine has no MuJoCo: see ../shared/gpu/README.md (wheels carried in .whl/). bench_qp's
@@ -143,32 +142,19 @@ case "$PHASE" in
       --skip-physics --largest --json "$OUT/largest.json"
     ;;
   breakdown)
-    # The kernel breakdown by hqp.* scope with command buffers off (so that every kernel maps to
-    # its HLO op, none to an opaque command_buffer_N): the default at 16 384 and 65 536 (physics
-    # in the same run) and ADMM at 65 536.
+    # The kernel breakdown by hqp.* scope (busy: the union of the kernels' intervals) with
+    # command buffers off, so that every kernel maps to its HLO op and none to an opaque
+    # command_buffer_N: the default at 65 536 (physics in the same run) and 16 384, ADMM at
+    # 65 536; then the default with them on (busy vs wall of the real program).
+    b64=(python3 scripts/bench_gpu.py --batches 65536 --steps 20 --repeats 2)
+    b16=(python3 scripts/bench_gpu.py --batches 16384 --steps 100 --repeats 2 --skip-physics)
     nocb="--xla_gpu_enable_command_buffer="
-    XLA_FLAGS="$nocb" step 110 nocb_16k python3 scripts/bench_gpu.py --batches 16384 --steps 100 \
-      --repeats 2 --skip-physics --trace /tmp/t16 --json "$OUT/nocb_16k.json"
-    XLA_FLAGS="$nocb" step 170 nocb_64k python3 scripts/bench_gpu.py --batches 65536 --steps 20 \
-      --repeats 2 --trace /tmp/t64 --json "$OUT/nocb_64k.json"
-    XLA_FLAGS="$nocb" step 120 nocb_64k_admm python3 scripts/bench_gpu.py --batches 65536 \
-      --steps 20 --repeats 2 --skip-physics --solver admm --trace /tmp/t64a \
-      --json "$OUT/nocb_64k_admm.json"
-    ;;
-  busy)
-    # breakdown's traces again with busy time as the union of the kernels' intervals (breakdown
-    # had subtracted overlapping GPU kernels as if nested): the default at 65 536 and 16 384
-    # with command buffers off, then on.
-    XLA_FLAGS="--xla_gpu_enable_command_buffer=" step 100 busy_nocb_64k python3 \
-      scripts/bench_gpu.py --batches 65536 --steps 20 --repeats 2 --skip-physics \
-      --trace /tmp/l64n --json "$OUT/busy_nocb_64k.json"
-    XLA_FLAGS="--xla_gpu_enable_command_buffer=" step 100 busy_nocb_16k python3 \
-      scripts/bench_gpu.py --batches 16384 --steps 100 --repeats 2 --skip-physics \
-      --trace /tmp/l16n --json "$OUT/busy_nocb_16k.json"
-    step 100 busy_cb_64k python3 scripts/bench_gpu.py --batches 65536 --steps 20 --repeats 2 \
-      --skip-physics --trace /tmp/l64 --json "$OUT/busy_cb_64k.json"
-    step 100 busy_cb_16k python3 scripts/bench_gpu.py --batches 16384 --steps 100 --repeats 2 \
-      --skip-physics --trace /tmp/l16 --json "$OUT/busy_cb_16k.json"
+    XLA_FLAGS="$nocb" step 120 nocb_64k "${b64[@]}" --trace /tmp/t64 --json "$OUT/nocb_64k.json"
+    XLA_FLAGS="$nocb" step 100 nocb_16k "${b16[@]}" --trace /tmp/t16 --json "$OUT/nocb_16k.json"
+    XLA_FLAGS="$nocb" step 90 nocb_64k_admm "${b64[@]}" --skip-physics --solver admm \
+      --trace /tmp/t64a --json "$OUT/nocb_64k_admm.json"
+    step 90 cb_64k "${b64[@]}" --skip-physics --trace /tmp/c64 --json "$OUT/cb_64k.json"
+    step 100 cb_16k "${b16[@]}" --trace /tmp/c16 --json "$OUT/cb_16k.json"
     ;;
   qp)
     step 270 bench_qp_admm python3 scripts/bench_qp.py --device gpu --dtype float32 --skip-sweep \
