@@ -102,6 +102,16 @@ class CascadeConfig:
             (none when every env certified). Same result per env as without it; needs the
             axis bound (calling it outside such a ``vmap`` is a trace-time error).
         fallback_capacity: envs per interior-point round, as a fraction of the batch (0, 1].
+        repair_iters: with ``warm_active_set`` and ``batch_axis``, where a level's warm
+            guess is not certified, up to this many primal-dual active-set corrections (drop
+            the held rows whose multiplier has the wrong sign, add the rows the candidate
+            violates; each guess solved exactly and certified like the warm one) for the
+            failed envs, compacted like the interior point, which then runs only if one of a
+            round's envs is still not certified (static; 0 = straight to the interior point).
+            On a GPU a round of corrections is a few kernels where the interior point's is a
+            50-iteration loop, which otherwise ran on most control steps of a large batch for
+            one or two envs. Without ``batch_axis`` (a single instance, a plain vmap) the
+            interior point follows the warm guess directly, as with 0.
         fallback: with ``warm_active_set``, run the interior point where a level's warm
             candidate is not certified (default). ``False`` returns the candidate as it is
             (status ``MAX_ITER``, ``LevelInfo.fast`` False) and compiles no ``lax.cond``: the
@@ -165,6 +175,7 @@ class CascadeConfig:
     batch_axis: str | None = None
     fallback_capacity: float = 1 / 16
     fallback: bool = True
+    repair_iters: int = 2
     native: bool = False
     held_capacity: int | None = None
     kkt: str = "auto"
@@ -197,6 +208,9 @@ class CascadeConfig:
         if not 0.0 < self.fallback_capacity <= 1.0:
             raise ValueError(
                 f"fallback_capacity must lie in (0, 1], got {self.fallback_capacity!r}")
+        if not (isinstance(self.repair_iters, int) and not isinstance(self.repair_iters, bool)
+                and self.repair_iters >= 0):
+            raise ValueError(f"repair_iters must be an int >= 0, got {self.repair_iters!r}")
         if not isinstance(self.native, bool):
             raise TypeError(f"native must be a bool, got {self.native!r}")
         if self.held_capacity is not None and not (
@@ -381,6 +395,7 @@ class _FastPath(NamedTuple):
     axis: str | None = None
     fallback_capacity: float = 1.0
     fallback: bool = True
+    repair_iters: int = 0
     native: bool = False
     held_capacity: int | None = None
     kkt: str = "lu"
@@ -453,25 +468,38 @@ def _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y, z_ref):
     """Fast path of a level: the previous control step's active set (rows with a clearly
     non-zero multiplier), solved exactly and certified by the KKT conditions; the interior
     point runs only when the certificate fails (``lax.cond``: on a single instance only the
-    taken branch runs; under a plain vmap both do and the result is selected; under a vmap
-    over the named ``batch.axis`` only the failed envs, see :func:`_compacted_fallback`).
-    With ``batch.fallback`` False the candidate is returned whether certified or not
-    (``polished`` = certified, status ``MAX_ITER`` when not)."""
+    taken branch runs; under a plain vmap both do and the result is selected). Under a vmap
+    over the named ``batch.axis`` the failed envs first get ``batch.repair_iters``
+    primal-dual active-set corrections of their guess (:func:`_corrected_guess`), each solved
+    and certified the same way, and the interior point runs only on a round with an env still
+    not certified (see :func:`_compacted_fallback`). With ``batch.fallback`` False the warm
+    candidate is returned whether certified or not (``polished`` = certified, status
+    ``MAX_ITER`` when not; no corrections)."""
     f64 = jnp.finfo(problem.q.dtype).bits >= 64
     thr = (1e-9 if f64 else 1e-4) * (1.0 + jnp.max(jnp.abs(warm_y)))
     lower, upper = warm_y < -thr, warm_y > thr
-    if batch.native:
-        from hqp_jax import native  # the C++ kernel is built on first use
 
-        zc, yc, ok = native.active_set_solve(problem, lower, upper, x_ref=z_ref)
-    else:
-        cap = problem.q.shape[0] if batch.held_capacity is None else batch.held_capacity
-        zc, yc, ok = qpsolve.active_set_solve(problem, lower, upper, x_ref=z_ref, capacity=cap,
-                                              kkt_method=batch.kkt)
+    def attempt(pr, lo, up, ref):
+        if batch.native:
+            from hqp_jax import native  # the C++ kernel is built on first use
 
-    def fast_sol():
-        zcl, prim, dual, _, _ = qpsolve._evaluate(problem, zc, yc)
-        return qpsolve.QPSolution(zc, zcl, yc, prim, dual,
+            return native.active_set_solve(pr, lo, up, x_ref=ref)
+        cap = pr.q.shape[0] if batch.held_capacity is None else batch.held_capacity
+        return qpsolve.active_set_solve(pr, lo, up, x_ref=ref, capacity=cap,
+                                        kkt_method=batch.kkt)
+
+    def repair(pr, z, y, lo, up, ref):
+        ok = jnp.asarray(False)
+        for _ in range(batch.repair_iters):  # static: a few corrections, each certified
+            lo, up = _corrected_guess(pr, z, y, lo, up)
+            z2, y2, ok2 = attempt(pr, lo, up, ref)
+            z, y = jnp.where(ok, z, z2), jnp.where(ok, y, y2)
+            ok = ok | ok2
+        return z, y, ok
+
+    def certified(pr, z, y):
+        zcl, prim, dual, _, _ = qpsolve._evaluate(pr, z, y)
+        return qpsolve.QPSolution(z, zcl, y, prim, dual,
                                   jnp.asarray(qpsolve.SOLVED, jnp.int32), jnp.asarray(True))
 
     def full(pr, w):
@@ -481,24 +509,60 @@ def _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y, z_ref):
             return ipm.solve(pr, settings, w, eq_rows=eq_rows)._replace(
                 polished=jnp.asarray(False))
 
+    zc, yc, ok = attempt(problem, lower, upper, z_ref)
     if not batch.fallback:
         status = jnp.where(ok, qpsolve.SOLVED, qpsolve.MAX_ITER).astype(jnp.int32)
-        return fast_sol()._replace(status=status, polished=ok)
+        return certified(problem, zc, yc)._replace(status=status, polished=ok)
+
+    def repaired(pr, w, z, y, lo, up, ref):  # (solution, certified) of the corrections
+        zr, yr, okr = repair(pr, z, y, lo, up, ref)
+        return certified(pr, zr, yr), okr
+
     if batch.axis is None:
-        return jax.lax.cond(ok, fast_sol, lambda: full(problem, warm))
+        # No corrections here: under a plain vmap (every branch runs, selected) they would only
+        # add work, and XLA:CPU deadlocked on them there (the hang of ../shared/DESIGN.md §5:
+        # reproduced with tests/test_compaction.py's batch, whether the corrections and the
+        # interior point sat in nested or in consecutive conditionals).
+        return jax.lax.cond(ok, lambda: certified(problem, zc, yc), lambda: full(problem, warm))
     with jax.named_scope("hqp.fallback"):
-        slow = _compacted_fallback(full, batch.axis, batch.fallback_capacity, ok,
-                                   (problem, warm))
-    return jax.tree.map(lambda f, s: jnp.where(ok, f, s), fast_sol(), slow)
+        slow = _compacted_fallback(lambda pr, w, *_: full(pr, w), batch.axis,
+                                   batch.fallback_capacity, ok,
+                                   (problem, warm, zc, yc, lower, upper, z_ref),
+                                   first=repaired if batch.repair_iters else None)
+    return jax.tree.map(lambda f, s: jnp.where(ok, f, s), certified(problem, zc, yc), slow)
 
 
-def _compacted_fallback(full, axis: str, capacity: float, ok, args):
+def _corrected_guess(problem: qpsolve.QP, z, y, lower, upper):
+    """One primal-dual active-set correction of an uncertified guess ``(lower, upper)`` from
+    its candidate ``(z, y)``: a held row stays held only where its multiplier has the right
+    sign (OSQP convention: ``y_i < 0`` at the lower bound, ``> 0`` at the upper), and a row
+    the candidate violates (beyond the certificate's tolerance, 1e-9 / 1e-4 relative in
+    float64 / float32) is added at the bound it crosses. Equality rows are held by
+    :func:`hqp_jax.qp.active_set_solve` whatever the guess."""
+    f64 = jnp.finfo(z.dtype).bits >= 64
+    tol = 1e-9 if f64 else 1e-4
+    l_fin, u_fin = problem.l > -qpsolve.INF_BOUND, problem.u < qpsolve.INF_BOUND
+    lo_b, up_b = jnp.where(l_fin, problem.l, 0.0), jnp.where(u_fin, problem.u, 0.0)
+    rs = 1.0 + jnp.maximum(jnp.max(jnp.abs(lo_b)), jnp.max(jnp.abs(up_b)))
+    Az = problem.A @ z
+    below = l_fin & (Az < lo_b - tol * rs)
+    above = u_fin & (Az > up_b + tol * rs)
+    keep_lo, keep_hi = lower & (y < 0), upper & (y > 0)
+    return keep_lo | (below & ~keep_hi), keep_hi | (above & ~keep_lo)
+
+
+def _compacted_fallback(full, axis: str, capacity: float, ok, args, first=None):
     """``full(*args)`` for the envs of the vmap axis ``axis`` whose ``ok`` is False, computed
     only for them: the failed envs' arguments are gathered (``all_gather``, an unbatched
     array of the whole batch), solved ``K = ⌈capacity · B⌉`` at a time in a loop whose trip
     count ``⌈n_failed / K⌉`` is the same for the whole batch (zero when all certified), and
     scattered back; each env then reads its own row. Envs that certified get an unused value.
-    Every solve sees only its own env's data, so no env can change another's result."""
+    Every solve sees only its own env's data, so no env can change another's result.
+
+    With ``first`` (``*args -> (result, done)``), a round runs ``first`` on its K envs and
+    ``full`` (on all K, their results taken only where ``first`` was not done) only when one
+    of them is not done: the round's ``lax.cond`` is unbatched, so a round that ``first``
+    settles skips ``full`` altogether."""
     ok_all = jax.lax.all_gather(ok, axis)  # (B,), unbatched
     B = ok_all.shape[0]
     K = max(1, min(B, math.ceil(capacity * B)))
@@ -512,7 +576,15 @@ def _compacted_fallback(full, axis: str, capacity: float, ok, args):
     def round_(r, buf):
         idx = jax.lax.dynamic_slice(failed, (r * K,), (K,))
         sub = jax.tree.map(lambda a: a[jnp.minimum(idx, B - 1)], args_all)
-        out = jax.vmap(full)(*sub)
+        if first is None:
+            out = jax.vmap(full)(*sub)
+        else:
+            pre, done = jax.vmap(first)(*sub)
+            need = ~done & (idx < B)
+            rest = jax.lax.cond(jnp.any(need), lambda: jax.vmap(full)(*sub),
+                                lambda: jax.tree.map(jnp.zeros_like, pre))
+            out = jax.tree.map(lambda p, f: jnp.where(
+                done.reshape(done.shape + (1,) * (p.ndim - 1)), p, f), pre, rest)
         return jax.tree.map(lambda b, o: b.at[idx].set(o, mode="drop"), buf, out)
 
     buf = jax.lax.fori_loop(0, (n_failed + K - 1) // K, round_, buf0)
@@ -686,7 +758,8 @@ def _hierarchy(config, terms, levels, bounds, state, L, Minv):
     eq_mask = jnp.asarray(lay.rows_eq)
     eq_rows = tuple(i for i, e in enumerate(lay.rows_eq) if e)
     batch = _FastPath(config.batch_axis, config.fallback_capacity, config.fallback,
-                      config.native, config.held_capacity, config.kkt, config.admm_impl)
+                      config.repair_iters, config.native, config.held_capacity, config.kkt,
+                      config.admm_impl)
     # hqp's dynamics rows are equality rows of level 1 only; below, they join the pins like
     # every achieved task value, so their rank in the reduced space is decided by the same
     # null-space threshold as in rhqp. Kept as equality rows there, they became numerically

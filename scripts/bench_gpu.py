@@ -69,6 +69,9 @@ def parse_args(argv=None):
     p.add_argument("--no-fallback", action="store_true",
                    help="CascadeConfig(fallback=False): the fast path's candidate even where "
                         "not certified (no interior point; measures the fallback's cost only)")
+    p.add_argument("--repair-iters", type=int, default=None,
+                   help="CascadeConfig.repair_iters: active-set corrections of an uncertified "
+                        "warm guess before the interior point (default 2; 0 = none)")
     p.add_argument("--held-capacity", type=int, default=None,
                    help="CascadeConfig.held_capacity: bound rows in the fast path's KKT "
                         "(default: the decision dimension)")
@@ -378,6 +381,8 @@ def main(argv=None) -> int:
             iters=a.admm_iters, grad="implicit")  # the benchmark takes no derivative
     fallback_kw = ({} if a.fallback_capacity is None
                    else {"fallback_capacity": a.fallback_capacity})
+    if a.repair_iters is not None:
+        fallback_kw["repair_iters"] = a.repair_iters
     ctrl = controller.paper_controller(robot, a.formulation, qp=solver,
                                        warm_active_set=not a.no_warm_active_set,
                                        batch_axis=None if a.no_compact else sim.BATCH_AXIS,
@@ -408,6 +413,7 @@ def main(argv=None) -> int:
         solver=repr(solver), warm_active_set=not a.no_warm_active_set,
         compacted_fallback=not a.no_compact, held_capacity=a.held_capacity,
         fallback=not a.no_fallback, fallback_capacity=ctrl.config.fallback_capacity,
+        repair_iters=ctrl.config.repair_iters,
         kkt=a.kkt, null_space=a.null_space, native=a.native,
         dtype="float64" if a.x64 else "float32", repeats=a.repeats,
         xla_flags=os.environ.get("XLA_FLAGS", ""), results=[],

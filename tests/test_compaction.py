@@ -5,7 +5,10 @@ vmap). Compaction only changes *which lanes run* the interior point, never what 
 computes; the interior point vmapped over a different number of lanes may round differently
 (XLA vectorizes by shape), so torques and gradients must agree to the solver's accuracy
 (asserted at 1e-9 relative; measured 8e-11 with one env per round, bitwise with all envs in one
-round), statuses and fast-path flags exactly.
+round), statuses and fast-path flags exactly (``repair_iters=0``). With the compacted path's
+active-set corrections (``repair_iters``, default 2) an env the corrections certify takes
+their solution instead of the interior point's: a different algorithm reaching the same
+optimum, so torques agree to 1e-9 (measured 2e-12) and more levels are certified.
 """
 
 import jax
@@ -68,7 +71,7 @@ def plain():
 @pytest.mark.parametrize("capacity", [1 / B, 1.0])
 def test_compacted_equals_plain(plain, capacity):
     ctrl = controller.paper_controller(ROBOT, batch_axis=sim.BATCH_AXIS,
-                                       fallback_capacity=capacity)
+                                       fallback_capacity=capacity, repair_iters=0)
     for (tau_p, info_p), (tau_c, info_c) in zip(plain, two_steps(ctrl), strict=True):
         rel = np.max(np.abs(np.asarray(tau_c - tau_p))) / np.max(np.abs(np.asarray(tau_p)))
         assert rel <= 1e-9, rel
@@ -81,6 +84,46 @@ def test_compacted_equals_plain(plain, capacity):
     n_slow = int(np.sum(~np.asarray(cold.levels[0].fast)))
     assert n_slow >= 2, n_slow
     assert np.mean(np.asarray(warm.levels[0].fast)) > 0.5
+
+
+@pytest.mark.timeout(300)
+def test_repaired_compacted_agrees_with_plain_and_certifies_more(plain):
+    """The default compacted path (two active-set corrections before the interior point):
+    the same torques and statuses as the plain path (which runs the interior point wherever
+    the warm guess fails), every level the plain path certified still certified, and on the
+    cold step more of level 1 (2 → 6 of 12 measured)."""
+    ctrl = controller.paper_controller(ROBOT, batch_axis=sim.BATCH_AXIS, fallback_capacity=1 / B)
+    assert ctrl.config.repair_iters == 2
+    for (tau_p, info_p), (tau_c, info_c) in zip(plain, two_steps(ctrl), strict=True):
+        rel = np.max(np.abs(np.asarray(tau_c - tau_p))) / np.max(np.abs(np.asarray(tau_p)))
+        assert rel <= 1e-9, rel
+        np.testing.assert_array_equal(np.asarray(info_c.status), np.asarray(info_p.status))
+        for lc, lp in zip(info_c.levels, info_p.levels, strict=True):
+            assert np.all(np.asarray(lc.fast) | ~np.asarray(lp.fast))
+    (_, cold_p), _ = plain
+    (_, cold_c), _ = two_steps(ctrl)
+    n_p, n_c = (int(np.sum(np.asarray(c.levels[0].fast))) for c in (cold_p, cold_c))
+    assert n_c >= n_p + 2, (n_p, n_c)
+
+
+def test_corrected_guess_finds_a_changed_active_set():
+    """One correction from a guess off by two rows (a held row whose bound is no longer active,
+    a missing row the candidate violates) certifies: min ½‖x − c‖² s.t. x ≤ 1 with c = (2, 0.5,
+    −3) and x₃ ≥ −1 has x* = (1, 0.5, −1); the guess holds row 2 (x₂ ≤ 1) instead of 1."""
+    qpp = qp.QP(P=jnp.eye(3), q=-jnp.array([2.0, 0.5, -3.0]),
+                A=jnp.concatenate([jnp.eye(3), jnp.eye(3)[2:]]),
+                l=jnp.array([-jnp.inf, -jnp.inf, -jnp.inf, -1.0]),
+                u=jnp.array([1.0, 1.0, 1.0, jnp.inf]))
+    lower = jnp.zeros(4, bool)
+    upper = jnp.array([False, True, False, False])
+    x, y, ok = qp.active_set_solve(qpp, lower, upper)
+    assert not bool(ok)
+    lower2, upper2 = cascade._corrected_guess(qpp, x, y, lower, upper)
+    np.testing.assert_array_equal(np.asarray(lower2), [False, False, False, True])
+    np.testing.assert_array_equal(np.asarray(upper2), [True, False, False, False])
+    x2, _, ok2 = qp.active_set_solve(qpp, lower2, upper2)
+    assert bool(ok2)
+    np.testing.assert_allclose(np.asarray(x2), [1.0, 0.5, -1.0], atol=1e-9)
 
 
 @pytest.mark.timeout(300)
@@ -127,6 +170,9 @@ def test_config_validation():
         cascade.CascadeConfig(fallback_capacity=1.5)
     with pytest.raises(TypeError, match="batch_axis"):
         cascade.CascadeConfig(batch_axis=3)
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="repair_iters"):
+            cascade.CascadeConfig(repair_iters=bad)
     # fallback=False (the real-time path's first stage) needs a fast path to fall back from.
     with pytest.raises(ValueError, match="fallback=False"):
         cascade.CascadeConfig(fallback=False, warm_active_set=False)

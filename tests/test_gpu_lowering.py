@@ -10,19 +10,21 @@ from triton_verify import verified
 from hqp_jax import controller, dynamics, qp, sim
 from hqp_jax import robot as robot_mod
 
-# config → (controller keywords, the file of the kernel each of its 3 levels must lower; the
-# two null spaces between levels are nullspace.py's Gram–Schmidt kernel in every config)
+# config → (controller keywords, the file of the kernel each of its 3 levels must lower, and
+# how many times per level: the warm active-set step and the compacted fallback's two
+# corrections (CascadeConfig.repair_iters) for the fast-path configs, one ADMM kernel for ADMM;
+# the two null spaces between levels are nullspace.py's Gram–Schmidt kernel in every config)
 CONFIGS = {
-    "default": ({}, "kkt.py"),  # kkt="sweep" on a GPU
-    "fused": ({"kkt": "fused"}, "active_set_kernel.py"),  # the active-set step as one kernel
-    "admm": ({"qp": qp.ADMMSettings(grad="implicit")}, "qp_kernel.py"),  # ADMM levels
+    "default": ({}, "kkt.py", 3),  # kkt="sweep" on a GPU
+    "fused": ({"kkt": "fused"}, "active_set_kernel.py", 3),  # the active-set step as one kernel
+    "admm": ({"qp": qp.ADMMSettings(grad="implicit")}, "qp_kernel.py", 1),  # ADMM levels
 }
 
 
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize("name", sorted(CONFIGS))
 def test_gpu_rollout_triton_modules_verify(name, monkeypatch):
-    kw, level_kernel = CONFIGS[name]
+    kw, level_kernel, per_level = CONFIGS[name]
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     with jax.enable_x64(False):
         robot = robot_mod.load()
@@ -37,8 +39,8 @@ def test_gpu_rollout_triton_modules_verify(name, monkeypatch):
             text = fn.trace(*args).lower(lowering_platforms=("cuda",)).as_text()
     assert errors == []
     files = sorted(k.rsplit("/", 1)[-1].split(":")[0] for k in errors.kernels)
-    assert files == sorted([level_kernel] * 3 + ["nullspace.py"] * 2), errors.kernels
-    assert text.count("__gpu$xla.gpu.triton") == errors.lowered == 5
+    assert files == sorted([level_kernel] * 3 * per_level + ["nullspace.py"] * 2), errors.kernels
+    assert text.count("__gpu$xla.gpu.triton") == errors.lowered == 3 * per_level + 2
     # no kernel loops as scf.while: qp_kernel's early stop written with while_loops aborted
     # Triton's compiler on an H200 (2026-12-20) though the verifier accepted it
     assert not any("scf.while" in str(m) for m in errors.modules)
