@@ -470,11 +470,11 @@ def _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y, z_ref):
     point runs only when the certificate fails (``lax.cond``: on a single instance only the
     taken branch runs; under a plain vmap both do and the result is selected). Under a vmap
     over the named ``batch.axis`` the failed envs first get ``batch.repair_iters``
-    primal-dual active-set corrections of their guess (:func:`_corrected_guess`), each solved
-    and certified the same way, and the interior point runs only on a round with an env still
-    not certified (see :func:`_compacted_fallback`). With ``batch.fallback`` False the warm
-    candidate is returned whether certified or not (``polished`` = certified, status
-    ``MAX_ITER`` when not; no corrections)."""
+    primal-dual active-set corrections of their guess (:func:`hqp_jax.qp.corrected_guess`),
+    each solved and certified the same way, and the interior point runs only on a round with
+    an env still not certified (see :func:`_compacted_fallback`). With ``batch.fallback``
+    False the warm candidate is returned whether certified or not (``polished`` = certified,
+    status ``MAX_ITER`` when not; no corrections)."""
     f64 = jnp.finfo(problem.q.dtype).bits >= 64
     thr = (1e-9 if f64 else 1e-4) * (1.0 + jnp.max(jnp.abs(warm_y)))
     lower, upper = warm_y < -thr, warm_y > thr
@@ -491,7 +491,7 @@ def _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y, z_ref):
     def repair(pr, z, y, lo, up, ref):
         ok = jnp.asarray(False)
         for _ in range(batch.repair_iters):  # static: a few corrections, each certified
-            lo, up = _corrected_guess(pr, z, y, lo, up)
+            lo, up = qpsolve.corrected_guess(pr, z, y, lo, up)
             z2, y2, ok2 = attempt(pr, lo, up, ref)
             z, y = jnp.where(ok, z, z2), jnp.where(ok, y, y2)
             ok = ok | ok2
@@ -530,25 +530,6 @@ def _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y, z_ref):
                                    (problem, warm, zc, yc, lower, upper, z_ref),
                                    first=repaired if batch.repair_iters else None)
     return jax.tree.map(lambda f, s: jnp.where(ok, f, s), certified(problem, zc, yc), slow)
-
-
-def _corrected_guess(problem: qpsolve.QP, z, y, lower, upper):
-    """One primal-dual active-set correction of an uncertified guess ``(lower, upper)`` from
-    its candidate ``(z, y)``: a held row stays held only where its multiplier has the right
-    sign (OSQP convention: ``y_i < 0`` at the lower bound, ``> 0`` at the upper), and a row
-    the candidate violates (beyond the certificate's tolerance, 1e-9 / 1e-4 relative in
-    float64 / float32) is added at the bound it crosses. Equality rows are held by
-    :func:`hqp_jax.qp.active_set_solve` whatever the guess."""
-    f64 = jnp.finfo(z.dtype).bits >= 64
-    tol = 1e-9 if f64 else 1e-4
-    l_fin, u_fin = problem.l > -qpsolve.INF_BOUND, problem.u < qpsolve.INF_BOUND
-    lo_b, up_b = jnp.where(l_fin, problem.l, 0.0), jnp.where(u_fin, problem.u, 0.0)
-    rs = 1.0 + jnp.maximum(jnp.max(jnp.abs(lo_b)), jnp.max(jnp.abs(up_b)))
-    Az = problem.A @ z
-    below = l_fin & (Az < lo_b - tol * rs)
-    above = u_fin & (Az > up_b + tol * rs)
-    keep_lo, keep_hi = lower & (y < 0), upper & (y > 0)
-    return keep_lo | (below & ~keep_hi), keep_hi | (above & ~keep_lo)
 
 
 def _compacted_fallback(full, axis: str, capacity: float, ok, args, first=None):

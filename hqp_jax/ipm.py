@@ -85,6 +85,14 @@ class IPMSettings:
             where it is not. Costs one (n + m)² LU. In the cascade it makes the interior-point
             levels exact where the active set is right (rHQP and HQP torques then agree to
             ~1e-14 median; 0 of 600 hard states differ by more than 1e-6, 3 without it).
+        polish_corrections: where the polish is not certified, up to this many primal-dual
+            active-set corrections of its active set (:func:`hqp_jax.qp.corrected_guess`:
+            drop held rows with wrong-signed multipliers, add violated rows), each solved and
+            certified the same way (static; one more LU each, run only where the polish
+            failed on a single instance, always under vmap). float32, the 500-QP corpus
+            (``bench_qp.py --dtype float32 --solver ipm``): within 1e-3 83.0 % with none,
+            87.2 % with 4 (the default; 2: +9 QPs, 4: +18), the weakly identified active sets
+            of the float32 iterate being mostly one or two rows off.
     """
 
     iters: int = 50
@@ -97,8 +105,14 @@ class IPMSettings:
     eps_prim_inf: float = 1e-5
     grad: str = "unrolled"
     polish: bool = True
+    polish_corrections: int = 4
 
     def __post_init__(self):
+        if not (isinstance(self.polish_corrections, int)
+                and not isinstance(self.polish_corrections, bool)
+                and self.polish_corrections >= 0):
+            raise ValueError("IPMSettings.polish_corrections must be an int >= 0, got "
+                             f"{self.polish_corrections!r}")
         if not isinstance(self.polish, bool):
             raise ValueError(f"IPMSettings.polish must be a bool, got {self.polish!r}")
         if not isinstance(self.iters, int) or isinstance(self.iters, bool) or self.iters < 1:
@@ -288,7 +302,22 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
         # row i is at its bound; equality rows are always held.
         lower = ml_ & (z_l > s_l)
         upper = mu_ & (z_u > s_u) & ~lower
-        xp, yp, cert = qpmod.active_set_solve(qp, lower | eq, upper, x_ref=x)
+        lower = lower | eq
+        xp, yp, cert = qpmod.active_set_solve(qp, lower, upper, x_ref=x)
+        if settings.polish_corrections:
+            def correct(args):
+                xp, yp, lo, up, cert = args
+                for _ in range(settings.polish_corrections):  # static
+                    lo, up = qpmod.corrected_guess(qp, xp, yp, lo, up)
+                    x2, y2, c2 = qpmod.active_set_solve(qp, lo, up, x_ref=x)
+                    xp, yp = jnp.where(cert, xp, x2), jnp.where(cert, yp, y2)
+                    cert = cert | c2
+                return xp, yp, cert
+
+            # On one instance the corrections run only where the polish failed (under vmap
+            # the conditional is a select and they always run).
+            xp, yp, cert = jax.lax.cond(cert, lambda a: a[:2] + (a[4],), correct,
+                                        (xp, yp, lower, upper, cert))
         pol = point(xp, yp)
 
         def kkt_error(c_):

@@ -763,3 +763,23 @@ def active_set_solve(
     if compact:
         ok = ok & fits
     return jnp.where(finite, x, 0.0), jnp.where(finite, y, 0.0), ok
+
+
+def corrected_guess(problem: QP, z: Array, y: Array, lower: Array,
+                    upper: Array) -> tuple[Array, Array]:
+    """One primal-dual active-set correction of an uncertified guess ``(lower, upper)`` from
+    its candidate ``(z, y)``: a held row stays held only where its multiplier has the right
+    sign (OSQP convention: ``y_i < 0`` at the lower bound, ``> 0`` at the upper), and a row
+    the candidate violates (beyond the certificate's tolerance, 1e-9 / 1e-4 relative in
+    float64 / float32) is added at the bound it crosses. Equality rows are held by
+    :func:`active_set_solve` whatever the guess."""
+    f64 = jnp.finfo(z.dtype).bits >= 64
+    tol = 1e-9 if f64 else 1e-4
+    l_fin, u_fin = problem.l > -INF_BOUND, problem.u < INF_BOUND
+    lo_b, up_b = jnp.where(l_fin, problem.l, 0.0), jnp.where(u_fin, problem.u, 0.0)
+    rs = 1.0 + jnp.maximum(jnp.max(jnp.abs(lo_b)), jnp.max(jnp.abs(up_b)))
+    Az = problem.A @ z
+    below = l_fin & (Az < lo_b - tol * rs)
+    above = u_fin & (Az > up_b + tol * rs)
+    keep_lo, keep_hi = lower & (y < 0), upper & (y > 0)
+    return keep_lo | (below & ~keep_hi), keep_hi | (above & ~keep_lo)

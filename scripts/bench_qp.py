@@ -103,6 +103,8 @@ def parse_args(argv=None):
                    help="--solver kernel with the fixed polish rounds (early_stop=False) "
                         "instead of its default per-QP early stops (hqp_jax.qp_kernel)")
     p.add_argument("--ipm-iters", type=int, default=50, help="IPMSettings.iters")
+    p.add_argument("--ipm-polish-corrections", type=int, default=None,
+                   help="IPMSettings.polish_corrections (default: the settings' default)")
     p.add_argument("--ipm-no-polish", action="store_true",
                    help="IPMSettings.polish = False (default: the active-set polish on)")
     p.add_argument("--sweep", default="25,50,100,200,400,800",
@@ -770,7 +772,9 @@ def main(argv=None) -> int:
     dev = jax.devices(a.device)[0]
     dtype = np.float64 if a.dtype == "float64" else np.float32
     if a.solver == "ipm":
-        settings = ipm.IPMSettings(iters=a.ipm_iters, polish=not a.ipm_no_polish)
+        kw = ({} if a.ipm_polish_corrections is None
+              else {"polish_corrections": a.ipm_polish_corrections})
+        settings = ipm.IPMSettings(iters=a.ipm_iters, polish=not a.ipm_no_polish, **kw)
         if not a.skip_sweep:
             print("[bench_qp] the iteration sweep is ADMM's: skipped for --solver ipm",
                   flush=True)

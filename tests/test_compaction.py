@@ -118,7 +118,7 @@ def test_corrected_guess_finds_a_changed_active_set():
     upper = jnp.array([False, True, False, False])
     x, y, ok = qp.active_set_solve(qpp, lower, upper)
     assert not bool(ok)
-    lower2, upper2 = cascade._corrected_guess(qpp, x, y, lower, upper)
+    lower2, upper2 = qp.corrected_guess(qpp, x, y, lower, upper)
     np.testing.assert_array_equal(np.asarray(lower2), [False, False, False, True])
     np.testing.assert_array_equal(np.asarray(upper2), [True, False, False, False])
     x2, _, ok2 = qp.active_set_solve(qpp, lower2, upper2)

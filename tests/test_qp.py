@@ -140,11 +140,12 @@ def test_ipm_polished_corpus_against_exact(corpus):
 def test_ipm_float32_level1_corpus_within_1e3(corpus):
     """float32 interior point + polish on the corpus's level-1 kinds (210 QPs, where rounding
     the data to float32 costs nothing: their rounded problems' exact solutions are all within
-    1e-3 of the originals'), against DAQP's float64 solution: measured 197 of 210 within 1e-3
-    relative (93.8 %), asserted >= 92 %. With the state frozen at a 1e-6 residual
-    (``tol_float32=1e-6``, the rule before session 22) it was 181 (86.2 %): the iterate
-    stopped before its multipliers and slacks separated, and the polish's active set was
-    wrong (docs/results/probe_f32_identification_s21.txt)."""
+    1e-3 of the originals'), against DAQP's float64 solution: measured 206 of 210 within 1e-3
+    relative (98.1 %), asserted >= 97 %. Without the polish's active-set corrections
+    (``polish_corrections=0``, session 22) it was 197 (93.8 %); with the state also frozen at
+    a 1e-6 residual (``tol_float32=1e-6``, the rule before session 22) 181 (86.2 %): the
+    iterate stopped before its multipliers and slacks separated, and the polish's active set
+    was wrong (docs/results/probe_f32_identification_s21.txt)."""
     from hqp_jax import ipm
 
     C, refs = corpus
@@ -161,7 +162,7 @@ def test_ipm_float32_level1_corpus_within_1e3(corpus):
     print(f"\n[ipm float32] level-1 kinds: {np.mean(errs <= 1e-3):.3f} within 1e-3 of "
           f"{len(errs)}, median error {np.median(errs):.1e}")
     assert len(errs) == 210
-    assert np.mean(errs <= 1e-3) >= 0.92, np.mean(errs <= 1e-3)
+    assert np.mean(errs <= 1e-3) >= 0.97, np.mean(errs <= 1e-3)
 
 
 @pytest.mark.timeout(300)
@@ -397,6 +398,11 @@ def test_settings_validation():
     with pytest.raises(ValueError, match="iters"):
         qp.ADMMSettings(iters=5.0)
     assert hash(qp.ADMMSettings()) == hash(qp.ADMMSettings())
+    from hqp_jax import ipm
+
+    for bad in (-1, 2.0, True):
+        with pytest.raises(ValueError, match="polish_corrections"):
+            ipm.IPMSettings(polish_corrections=bad)
 
 
 def test_public_names():
