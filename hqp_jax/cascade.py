@@ -489,12 +489,18 @@ def _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y, z_ref):
                                         kkt_method=batch.kkt)
 
     def repair(pr, z, y, lo, up, ref):
-        ok = jnp.asarray(False)
-        for _ in range(batch.repair_iters):  # static: a few corrections, each certified
-            lo, up = qpsolve.corrected_guess(pr, z, y, lo, up)
-            z2, y2, ok2 = attempt(pr, lo, up, ref)
-            z, y = jnp.where(ok, z, z2), jnp.where(ok, y, y2)
-            ok = ok | ok2
+        def one(_, st):  # one correction; the first certified candidate is kept
+            z, y, lo, up, ok = st
+            lo2, up2 = qpsolve.corrected_guess(pr, z, y, lo, up)
+            z2, y2, ok2 = attempt(pr, lo2, up2, ref)
+            keep = lambda a, b: jnp.where(ok, a, b)  # noqa: E731
+            return keep(z, z2), keep(y, y2), keep(lo, lo2), keep(up, up2), ok | ok2
+
+        # Unrolled on a GPU (a loop there is a host round trip per iteration), a loop
+        # elsewhere (XLA:CPU compile time); the same arithmetic either way.
+        unroll = jax.default_backend() == "gpu"
+        z, y, _, _, ok = jax.lax.fori_loop(0, batch.repair_iters, one,
+                                           (z, y, lo, up, jnp.asarray(False)), unroll=unroll)
         return z, y, ok
 
     def certified(pr, z, y):

@@ -11,12 +11,13 @@ from hqp_jax import controller, dynamics, qp, sim
 from hqp_jax import robot as robot_mod
 
 # config → (controller keywords, the file of the kernel each of its 3 levels must lower, and
-# how many times per level: the warm active-set step and the compacted fallback's two
-# corrections (CascadeConfig.repair_iters) for the fast-path configs, one ADMM kernel for ADMM;
+# how many times per level: the warm active-set step and the compacted fallback's corrections
+# (CascadeConfig.repair_iters: one loop body, lowered once and unrolled on a GPU) for the
+# fast-path configs, one ADMM kernel for ADMM;
 # the two null spaces between levels are nullspace.py's Gram–Schmidt kernel in every config)
 CONFIGS = {
-    "default": ({}, "kkt.py", 3),  # kkt="sweep" on a GPU
-    "fused": ({"kkt": "fused"}, "active_set_kernel.py", 3),  # the active-set step as one kernel
+    "default": ({}, "kkt.py", 2),  # kkt="sweep" on a GPU
+    "fused": ({"kkt": "fused"}, "active_set_kernel.py", 2),  # the active-set step as one kernel
     "admm": ({"qp": qp.ADMMSettings(grad="implicit")}, "qp_kernel.py", 1),  # ADMM levels
 }
 
