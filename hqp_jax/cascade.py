@@ -489,19 +489,11 @@ def _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y, z_ref):
                                         kkt_method=batch.kkt)
 
     def repair(pr, z, y, lo, up, ref):
-        def one(_, st):  # one correction; the first certified candidate is kept
-            z, y, lo, up, ok = st
-            lo2, up2 = qpsolve.corrected_guess(pr, z, y, lo, up)
-            z2, y2, ok2 = attempt(pr, lo2, up2, ref)
-            keep = lambda a, b: jnp.where(ok, a, b)  # noqa: E731
-            return keep(z, z2), keep(y, y2), keep(lo, lo2), keep(up, up2), ok | ok2
-
         # Unrolled on a GPU (a loop there is a host round trip per iteration), a loop
         # elsewhere (XLA:CPU compile time); the same arithmetic either way.
-        unroll = jax.default_backend() == "gpu"
-        z, y, _, _, ok = jax.lax.fori_loop(0, batch.repair_iters, one,
-                                           (z, y, lo, up, jnp.asarray(False)), unroll=unroll)
-        return z, y, ok
+        return qpsolve.corrected_solve(pr, z, y, lo, up, jnp.asarray(False),
+                                       lambda lo2, up2: attempt(pr, lo2, up2, ref),
+                                       batch.repair_iters, jax.default_backend() == "gpu")
 
     def certified(pr, z, y):
         zcl, prim, dual, _, _ = qpsolve._evaluate(pr, z, y)

@@ -305,22 +305,17 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
         lower = lower | eq
         xp, yp, cert = qpmod.active_set_solve(qp, lower, upper, x_ref=x)
         if settings.polish_corrections:
-            def one(_, st):
-                xp, yp, lo, up, cert = st
-                lo2, up2 = qpmod.corrected_guess(qp, xp, yp, lo, up)
-                x2, y2, c2 = qpmod.active_set_solve(qp, lo2, up2, x_ref=x)
-                keep = lambda a, b: jnp.where(cert, a, b)  # noqa: E731 (first certified)
-                return keep(xp, x2), keep(yp, y2), keep(lo, lo2), keep(up, up2), cert | c2
-
             def correct(st):
                 # A loop, not unrolled: the interior point is compiled into every cascade, and
-                # four unrolled KKT solves made its compile ~50 % longer.
-                return lax.fori_loop(0, settings.polish_corrections, one, st)
+                # four unrolled KKT solves made one QP's XLA:CPU compile ~34 % longer.
+                return qpmod.corrected_solve(
+                    qp, *st, lambda lo, up: qpmod.active_set_solve(qp, lo, up, x_ref=x),
+                    settings.polish_corrections)
 
             # On one instance the corrections run only where the polish failed (under vmap
             # the conditional is a select and they always run).
-            xp, yp, _, _, cert = jax.lax.cond(cert, lambda st: st, correct,
-                                              (xp, yp, lower, upper, cert))
+            xp, yp, cert = jax.lax.cond(cert, lambda st: (st[0], st[1], st[4]), correct,
+                                        (xp, yp, lower, upper, cert))
         pol = point(xp, yp)
 
         def kkt_error(c_):

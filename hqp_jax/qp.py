@@ -783,3 +783,24 @@ def corrected_guess(problem: QP, z: Array, y: Array, lower: Array,
     above = u_fin & (Az > up_b + tol * rs)
     keep_lo, keep_hi = lower & (y < 0), upper & (y > 0)
     return keep_lo | (below & ~keep_hi), keep_hi | (above & ~keep_lo)
+
+
+def corrected_solve(problem: QP, z: Array, y: Array, lower: Array, upper: Array, ok: Array,
+                    solve, iters: int, unroll: bool = False) -> tuple[Array, Array, Array]:
+    """Up to ``iters`` (static) :func:`corrected_guess` steps from the candidate ``(z, y)`` of
+    the guess ``(lower, upper)``, each guess solved and certified by ``solve(lower, upper) ->
+    (z, y, certified)`` (e.g. :func:`active_set_solve`); the first certified candidate is
+    kept (``ok``: the given candidate already is). A ``lax.fori_loop``, unrolled with
+    ``unroll``. Returns ``(z, y, certified)``."""
+    def one(_, st):
+        z, y, lo, up, ok = st
+        lo2, up2 = corrected_guess(problem, z, y, lo, up)
+        z2, y2, ok2 = solve(lo2, up2)
+
+        def keep(a, b):
+            return jnp.where(ok, a, b)
+
+        return keep(z, z2), keep(y, y2), keep(lo, lo2), keep(up, up2), ok | ok2
+
+    z, y, _, _, ok = lax.fori_loop(0, iters, one, (z, y, lower, upper, ok), unroll=unroll)
+    return z, y, ok
