@@ -30,9 +30,11 @@ How the levels are solved (this is where we go beyond the paper; ``../shared/DES
   slackness such a bound is active at *every* optimum of that level, so it is frozen exactly) —
   are stacked, row-normalized, and their null space ``Z`` (an orthonormal basis from ``eigh`` or
   a rank-revealing Gram–Schmidt, :mod:`hqp_jax.nullspace`; fixed shape n_x × n_x with masked
-  columns) parametrizes ``x = x_{k−1} + Z z``. The higher levels' achieved task values then hold
-  by construction, to round-off, and lower levels do not face the degenerate feasible sets that
-  pinned equality rows + active bounds create.
+  columns) parametrizes ``x = x_{k−1} + Z z``; with Gram–Schmidt (the GPU's default) each
+  level's basis continues from the previous level's row-space directions, reducing only the
+  rows it adds (:func:`hqp_jax.nullspace.extend_null_basis`). The higher levels' achieved
+  task values then hold by construction, to round-off, and lower levels do not face the
+  degenerate feasible sets that pinned equality rows + active bounds create.
 * Each reduced QP is solved by the fixed-iteration ADMM of :mod:`hqp_jax.qp` (with polish),
   warm-started from the previous control step's level solution.
 
@@ -383,9 +385,13 @@ def _layout(config: CascadeConfig, terms: Terms, bounds: Bounds, L: jax.Array,
     )
 
 
-def _null_basis(config: CascadeConfig, R: jax.Array, n_x: int) -> tuple[jax.Array, jax.Array]:
+def _null_basis(config: CascadeConfig, R: jax.Array, n_x: int,
+                prior: nullspace.RowBasis | None = None):
+    """``(Z, d, basis)`` of the pins ``R``, continuing from ``prior`` (the basis of its first
+    rows, :func:`hqp_jax.nullspace.extend_null_basis`)."""
     with jax.named_scope("hqp.null_space"):
-        return nullspace.null_basis(R, n_x, config.rank_tol, config.null_space, config.native)
+        return nullspace.extend_null_basis(R, n_x, config.rank_tol, config.null_space,
+                                           config.native, prior)
 
 
 class _FastPath(NamedTuple):
@@ -733,6 +739,7 @@ def _hierarchy(config, terms, levels, bounds, state, L, Minv):
     lay = _layout(config, terms, bounds, L, Minv)
     x = jnp.zeros(lay.n_x, terms.M.dtype)
     pins = []  # rows kept by lower levels (normalized later)
+    basis = None  # the row-space basis of the pins so far (Gram–Schmidt null spaces)
     infos, xs, ys = [], [], []
     eq_mask = jnp.asarray(lay.rows_eq)
     eq_rows = tuple(i for i, e in enumerate(lay.rows_eq) if e)
@@ -761,7 +768,7 @@ def _hierarchy(config, terms, levels, bounds, state, L, Minv):
             eqk = jnp.concatenate([eqk, jnp.zeros(G.shape[0], bool)])
         R = jnp.concatenate(pins) if pins else jnp.zeros((0, lay.n_x), x.dtype)
         with jax.named_scope(f"hqp.level{k + 1}"):
-            Z, n_free = _null_basis(config, R, lay.n_x)
+            Z, n_free, basis = _null_basis(config, R, lay.n_x, basis)
             x, sol = _reduced_solve(
                 G.T @ G, -G.T @ c, C, lo, hi, x, Z, state.x[k], state.y[k], config.qp,
                 eq_rows if k == 0 else (), config.warm_active_set, batch)
@@ -776,7 +783,7 @@ def _hierarchy(config, terms, levels, bounds, state, L, Minv):
     C, lo, hi = lay.rows_C, lo_low, hi_low
     reg_settings = config.reg_qp or config.qp
     with jax.named_scope("hqp.regularization"):
-        Z, n_free = _null_basis(config, R, lay.n_x)
+        Z, n_free, _ = _null_basis(config, R, lay.n_x, basis)
         x, sol = _reduced_solve(lay.reg_P, lay.reg_q, C, lo, hi, x, Z, state.x[-1],
                                 state.y[-1], reg_settings, (), config.warm_active_set, batch)
     frozen = _frozen(config, sol.y, C @ x, lo, hi, eq_mask)

@@ -27,6 +27,12 @@ Two methods, the same subspace to round-off where the rank is clear:
   complement completed by Householder reflections of the accepted directions): 4–7 µs per
   15-wide basis of 12–27 rows vs eigh's 18 µs inside a compiled loop (Xeon dev box).
 
+The Gram–Schmidt loops run only the steps that can do work (dynamic trip counts, counted
+loops): the row phase min(n − k₀, r), the complement n − k. And the cascade's pins only grow
+from level to level, so :func:`extend_null_basis` continues a level's Gram–Schmidt from the
+previous level's accepted directions (:class:`RowBasis`) and reduces only the rows it adds:
+the rhqp regularization level's 87 pinned rows become 45 new ones and ~3 row steps.
+
 The thresholds differ slightly in meaning: a pivoted residual brackets the next singular value
 within modest factors, so near a rank change the two methods may decide differently (both are
 valid bases of a subspace of that rank; the cascade's result is the same where the rank is
@@ -53,6 +59,7 @@ Gram–Schmidt directions and ``B = R̂ Qᵀ`` (``"gram_schmidt"``).
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -70,6 +77,22 @@ def resolve(method: str, native: bool = False) -> str:
     if method == "auto":
         return "gram_schmidt" if native or jax.default_backend() == "gpu" else "eigh"
     return method
+
+
+class RowBasis(NamedTuple):
+    """The accepted row-space directions of rows already reduced, for :func:`extend_null_basis`.
+
+    Q: (n, n) the directions as rows, the first ``sum(kept)`` orthonormal, the rest zero.
+    kept: (n,) 0/1, Q's row mask.
+    rows: the number of leading rows of the stack they came from (a Python int).
+
+    Their derivative is not carried (zero tangents): :func:`extend_null_basis` differentiates
+    through the whole row stack instead.
+    """
+
+    Q: jax.Array
+    kept: jax.Array
+    rows: int
 
 
 @precision.highest
@@ -91,23 +114,61 @@ def null_basis(R: jax.Array, n_x: int, rank_tol: float, method: str = "eigh",
         Z: (n_x, n_x), first ``d`` columns an orthonormal null-space basis, the rest zero.
         d: () int32, the null-space dimension.
     """
+    Z, d, _ = extend_null_basis(R, n_x, rank_tol, method, native)
+    return Z, d
+
+
+@precision.highest
+def extend_null_basis(R: jax.Array, n_x: int, rank_tol: float, method: str = "eigh",
+                      native: bool = False, prior: RowBasis | None = None
+                      ) -> tuple[jax.Array, jax.Array, RowBasis | None]:
+    """:func:`null_basis` of ``R``, continuing from the :class:`RowBasis` of its first rows.
+
+    The cascade's pins grow level by level: the regularization level keeps every row level 2
+    kept plus level 2's own. With ``prior`` (the basis :func:`extend_null_basis` returned for
+    ``R[:prior.rows]``) the plain and Pallas Gram–Schmidt reduce only the new rows: they are
+    projected off the prior directions first (twice, ``R̂ − (R̂ Qᵀ) Q``), the coordinate
+    candidates likewise (``I − QᵀQ``), and the row phase continues from the prior's count.
+    The rank test is the one of a direct run (each row's residual² after removing the
+    accepted directions, against ``rank_tol``, on rows normalized in the full space); only the
+    pivot order differs (the prior rows first, which is the hierarchy's order), so the basis
+    spans the same subspace where the rank is clear. On the 87 × 15 regularization pins of the
+    15-DoF robot this runs a 45-row stack instead of an 87-row one and ~3 row steps instead of
+    ~15. ``"eigh"`` and the native kernel ignore ``prior`` (and return ``None`` for it).
+
+    Returns:
+        Z, d: as :func:`null_basis`.
+        basis: the :class:`RowBasis` of all of ``R`` (Gram–Schmidt), or ``None``.
+    """
     method = resolve(method, native)
     if method == "gram_schmidt" and native and jax.default_backend() == "cpu":
         method = "native"
     if R.shape[0] == 0:
-        return jnp.eye(n_x, dtype=R.dtype), jnp.asarray(n_x, jnp.int32)
+        basis = None
+        if method == "gram_schmidt":
+            basis = RowBasis(jnp.zeros((n_x, n_x), R.dtype), jnp.zeros(n_x, R.dtype), 0)
+        return jnp.eye(n_x, dtype=R.dtype), jnp.asarray(n_x, jnp.int32), basis
     # ‖row‖ with a safe derivative at zero rows (the unmasked sqrt has an infinite one there).
     sq = jnp.sum(R * R, axis=1, keepdims=True)
     nonzero = sq > 0
     norms = jnp.sqrt(jnp.where(nonzero, sq, 1.0))
     Rn = jnp.where(nonzero, R / norms, 0.0)
     tol = max(rank_tol, 100.0 * float(jnp.finfo(R.dtype).eps))
-    Z, free = _basis_normalized(Rn, tol, method)
-    return Z, jnp.sum(free).astype(jnp.int32)
+    if method != "gram_schmidt" or prior is None or prior.rows == 0:
+        prior_rows, prior = 0, None
+    else:
+        if not 0 < prior.rows <= R.shape[0]:
+            raise ValueError(f"prior.rows = {prior.rows} must be in 1..{R.shape[0]}")
+        prior_rows, prior = prior.rows, (jax.lax.stop_gradient(prior.Q),
+                                         jax.lax.stop_gradient(prior.kept))
+    Z, free, Q, kept = _basis_normalized(Rn, prior, tol, method, prior_rows)
+    basis = RowBasis(Q, kept, R.shape[0]) if method == "gram_schmidt" else None
+    return Z, jnp.sum(free).astype(jnp.int32), basis
 
 
-def _primal(Rn, rank_tol, method):
-    """``(Z, free, Rpinv_op)``: Rpinv_op(v) applies ``R̂⁺`` (on the kept row space) to (r, ·)."""
+def _primal(Rn, prior, rank_tol, method, prior_rows):
+    """``(Z, free, Q, kept, Rpinv_op)``: Rpinv_op(v) applies ``R̂⁺`` (on the kept row space)
+    to (r, ·); ``Q``, ``kept`` only meaningful for the Gram–Schmidt methods."""
     if method == "eigh":
         lam, V = jnp.linalg.eigh(Rn.T @ Rn)
         free = lam <= rank_tol * jnp.maximum(1.0, lam[-1])
@@ -117,42 +178,63 @@ def _primal(Rn, rank_tol, method):
             inv = jnp.where(free, 0.0, 1.0 / jnp.where(free, 1.0, lam))  # G⁺ on the row space
             return (V * inv[None, :]) @ (V.T @ (Rn.T @ v))
 
-        return Z, free.astype(Rn.dtype), pinv
+        zero = jnp.zeros_like(Z)
+        return Z, free.astype(Rn.dtype), zero, zero[0], pinv
     if method == "native":
         from hqp_jax import native
 
         Z, free, Q, kept = native.gram_schmidt(Rn, rank_tol)
-    else:
+    elif prior is None:
         Z, free, Q, kept = gram_schmidt(Rn, rank_tol)
+    else:
+        Q0, kept0 = prior
+        new = Rn[prior_rows:]
+        E0 = jnp.eye(Rn.shape[1], dtype=Rn.dtype)
+        for _ in range(2):  # Gram–Schmidt twice, as for every accepted direction
+            new = new - (new @ Q0.T) @ Q0
+            E0 = E0 - (E0 @ Q0.T) @ Q0
+        Z, free, Q, kept = gram_schmidt(new, rank_tol, (E0, Q0, kept0))
 
     def pinv(v):
         B = Rn @ Q.T  # (r, n): the rows in the accepted directions (zero columns elsewhere)
         S = B.T @ B + jnp.diag(1.0 - kept)
         return Q.T @ jnp.linalg.solve(S, B.T @ v)
 
-    return Z, free, pinv
+    return Z, free, Q, kept, pinv
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2))
-def _basis_normalized(Rn: jax.Array, rank_tol: float, method: str):
-    """``(Z, free)`` of the normalized rows Rn (r, n); ``free`` (n,) the 0/1 column mask."""
-    Z, free, _ = _primal(Rn, rank_tol, method)
-    return Z, free
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2, 3, 4))
+def _basis_normalized(Rn: jax.Array, prior, rank_tol: float, method: str, prior_rows: int):
+    """``(Z, free, Q, kept)`` of the normalized rows Rn (r, n); ``free`` (n,) Z's 0/1 column
+    mask; ``prior`` ``(Q0, kept0)`` of ``Rn[:prior_rows]`` or ``None``."""
+    return _primal(Rn, prior, rank_tol, method, prior_rows)[:4]
 
 
 @_basis_normalized.defjvp
 @precision.highest
-def _basis_normalized_jvp(rank_tol, method, primals, tangents):
-    (Rn,), (dRn,) = primals, tangents
-    Z, free, pinv = _primal(Rn, rank_tol, method)
+def _basis_normalized_jvp(rank_tol, method, prior_rows, primals, tangents):
+    (Rn, prior), (dRn, _) = primals, tangents
+    Z, free, Q, kept, pinv = _primal(Rn, prior, rank_tol, method, prior_rows)
     dZ = -pinv(dRn @ Z)
-    return (Z, free), (dZ, jnp.zeros_like(free))
+    # Q's tangent is not carried (RowBasis): the next extension differentiates through the
+    # full stack. free and kept are piecewise constant.
+    zero = jnp.zeros_like
+    return (Z, free, Q, kept), (dZ, zero(free), zero(Q), zero(kept))
 
 
-def gram_schmidt(Rn: jax.Array, rank_tol: float):
+def gram_schmidt(Rn: jax.Array, rank_tol: float, init=None):
     """Row-pivoted, rank-revealing Gram–Schmidt of the unit (or zero) rows Rn (r, n).
 
-    Runs as one Pallas kernel on a GPU, as plain JAX elsewhere.
+    Runs as one Pallas kernel on a GPU, as plain JAX elsewhere. Both loops have the trip count
+    of their work (dynamic; on a GPU one env per program, so no env waits on another's): the
+    row phase min(n − k₀, r) steps, the complement ``n − k``.
+
+    Args:
+        Rn: (r, n) unit or zero rows.
+        rank_tol: threshold on a pivot's residual².
+        init: optional ``(E, Q, kept)`` to continue from (:func:`extend_null_basis`): the
+            coordinate candidates (n, n) and ``Rn`` already projected off the ``sum(kept)``
+            directions ``Q`` (n, n).
 
     Returns:
         Z: (n, n) null-space basis, first ``n − k`` columns orthonormal, the rest zero.
@@ -161,23 +243,29 @@ def gram_schmidt(Rn: jax.Array, rank_tol: float):
         kept: (n,) 0/1, Q's row mask.
     """
     if jax.default_backend() == "gpu":
-        return gram_schmidt_pallas(Rn, rank_tol)
-    return _gram_schmidt(Rn, Rn.shape[1], rank_tol)
+        return gram_schmidt_pallas(Rn, rank_tol, init=init)
+    return _gram_schmidt(Rn, Rn.shape[1], rank_tol, init)
 
 
-def _gram_schmidt(Rn: jax.Array, n: int, rank_tol: float):
-    """:func:`gram_schmidt` on rows padded to (Rp, N) (zero padding, ``n`` the true width);
-    masks only, so that it lowers to Triton. Returns the (N, N) / (N,) arrays."""
+def _gram_schmidt(Rn: jax.Array, n: int, rank_tol: float, init=None, r: int | None = None):
+    """:func:`gram_schmidt` on rows padded to (Rp, N) (zero padding, ``n`` the true width, ``r``
+    the true row count; ``init`` padded to N likewise); masks only, so that it lowers to
+    Triton. Returns the (N, N) / (N,) arrays."""
     Rp, N = Rn.shape
+    r = Rp if r is None else r
     dt = Rn.dtype
     ridx = jax.lax.broadcasted_iota(jnp.int32, (Rp,), 0)
     rgrid = jax.lax.broadcasted_iota(jnp.int32, (Rp, N), 0)
     sq_r = jax.lax.broadcasted_iota(jnp.int32, (N, N), 0)
     sq_c = jax.lax.broadcasted_iota(jnp.int32, (N, N), 1)
     idx = jax.lax.broadcasted_iota(jnp.int32, (N,), 0)
-    E = jnp.where((sq_r == sq_c) & (sq_r < n), 1.0, 0.0).astype(dt)  # candidates e_j, j < n
-    Q = jnp.zeros((N, N), dt)
-    k = jnp.zeros((), jnp.int32)
+    if init is None:
+        E = jnp.where((sq_r == sq_c) & (sq_r < n), 1.0, 0.0).astype(dt)  # candidates e_j, j < n
+        Q = jnp.zeros((N, N), dt)
+        k = jnp.zeros((), jnp.int32)
+    else:
+        E, Q, kept = init
+        k = jnp.sum(kept).astype(jnp.int32)
 
     def orth(v, B, axis):
         # v − Bᵀ(B v) with B's directions along ``axis`` (0: rows of B, 1: columns of B)
@@ -198,7 +286,7 @@ def _gram_schmidt(Rn: jax.Array, n: int, rank_tol: float):
         v = jnp.sum(jnp.where(rgrid == i, R, 0.0), axis=0)
         accept = m > rank_tol
         v = unit(orth(v, Q, 0), accept)  # the second Gram–Schmidt pass
-        Q = jnp.where(sq_r == t, v[None, :], Q)
+        Q = jnp.where(sq_r == k, v[None, :], Q)
         R = R - jnp.sum(R * v[None, :], axis=1)[:, None] * v[None, :]
         E = E - jnp.sum(E * v[None, :], axis=1)[:, None] * v[None, :]
         return R, E, Q, k + accept.astype(jnp.int32)
@@ -214,16 +302,21 @@ def _gram_schmidt(Rn: jax.Array, n: int, rank_tol: float):
         E = E - jnp.sum(E * v[None, :], axis=1)[:, None] * v[None, :]
         return E, Z
 
-    # Loops, not unrolled: a fraction of the CPU compile time (the unrolled form was not
-    # timed on a GPU).
-    _, E, Q, k = jax.lax.fori_loop(0, n, row_step, (Rn, E, Q, k))
-    _, Z = jax.lax.fori_loop(0, n, complement_step, (E, jnp.zeros((N, N), dt)))
+    # Loops, not unrolled (a fraction of the CPU compile time), with the trip counts of the
+    # work: at most min(n − k₀, r) directions can still be accepted (k₀ those of ``init``),
+    # and only n − k complement columns exist. On the rhqp cascade's level 2 that is 15 + ~3
+    # steps of 2 × 15, on the regularization level continued from level 2
+    # (extend_null_basis) ~3 + ~0. Both are counted loops (scf.for in Triton): an early exit
+    # at the first rejected pivot would need a while loop, and Triton's compiler aborted on
+    # an scf.while kernel on an H200 (2026-12-20, qp_kernel's early stop).
+    _, E, Q, k = jax.lax.fori_loop(0, jnp.minimum(n - k, r), row_step, (Rn, E, Q, k))
+    _, Z = jax.lax.fori_loop(0, n - k, complement_step, (E, jnp.zeros((N, N), dt)))
     free = (idx < n - k).astype(dt)
     kept = (idx < k).astype(dt)
     return Z, free, Q, kept
 
 
-def gram_schmidt_pallas(Rn: jax.Array, rank_tol: float, interpret: bool = False):
+def gram_schmidt_pallas(Rn: jax.Array, rank_tol: float, interpret: bool = False, init=None):
     """:func:`gram_schmidt` as one Pallas kernel (one program per env under ``vmap``)."""
     from jax.experimental import pallas as pl
 
@@ -231,10 +324,7 @@ def gram_schmidt_pallas(Rn: jax.Array, rank_tol: float, interpret: bool = False)
     N = max(16, 1 << (n - 1).bit_length())  # Triton blocks: powers of two
     Rp = max(16, 1 << (r - 1).bit_length())
     Rpad = jnp.zeros((Rp, N), Rn.dtype).at[:r, :n].set(Rn)
-
-    def kernel(r_ref, z_ref, f_ref, q_ref, k_ref):
-        z_ref[...], f_ref[...], q_ref[...], k_ref[...] = _gram_schmidt(r_ref[...], n, rank_tol)
-
+    sq, vec = jax.ShapeDtypeStruct((N, N), Rn.dtype), jax.ShapeDtypeStruct((N,), Rn.dtype)
     params = {}
     if not interpret:
         from jax.experimental.pallas import triton as plt
@@ -242,7 +332,23 @@ def gram_schmidt_pallas(Rn: jax.Array, rank_tol: float, interpret: bool = False)
         # ~32 values of the row block per thread
         warps = max(1, min(8, Rp * N // 1024))
         params = dict(compiler_params=plt.CompilerParams(num_warps=warps))
-    sq, vec = jax.ShapeDtypeStruct((N, N), Rn.dtype), jax.ShapeDtypeStruct((N,), Rn.dtype)
+    if init is None:
+        def kernel(r_ref, z_ref, f_ref, q_ref, k_ref):
+            z_ref[...], f_ref[...], q_ref[...], k_ref[...] = _gram_schmidt(
+                r_ref[...], n, rank_tol, r=r)
+
+        args = (Rpad,)
+    else:
+        E, Q, kept = init
+
+        def kernel(r_ref, e_ref, q0_ref, k0_ref, z_ref, f_ref, q_ref, k_ref):
+            z_ref[...], f_ref[...], q_ref[...], k_ref[...] = _gram_schmidt(
+                r_ref[...], n, rank_tol, (e_ref[...], q0_ref[...], k0_ref[...]), r)
+
+        def pad(a):
+            return jnp.zeros((N,) * a.ndim, a.dtype).at[tuple(slice(0, n) for _ in a.shape)].set(a)
+
+        args = (Rpad, pad(E), pad(Q), pad(kept))
     call = pl.pallas_call(kernel, out_shape=(sq, vec, sq, vec), interpret=interpret, **params)
-    Z, free, Q, kept = call(Rpad)
+    Z, free, Q, kept = call(*args)
     return Z[:n, :n], free[:n], Q[:n, :n], kept[:n]

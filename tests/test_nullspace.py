@@ -143,6 +143,104 @@ def test_native_kernel_spans_the_same_subspaces(dtype):
         assert np.max(np.abs(_cols(np.asarray(Z, float)) - _cols(np.asarray(Zp, float)))) <= tol
 
 
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("dtype,tol", [(jnp.float64, 1e-12), (jnp.float32, 1e-4)])
+def test_extended_basis_spans_the_direct_one(dtype, tol):
+    """extend_null_basis continued from the RowBasis of a stack's first rows (the cascade's
+    regularization level after level 2) gives the direct Gram–Schmidt's d and projector ZZᵀ,
+    and the prior's directions stay its first rows, on 24 stacks of 42 + 45 rows (the rhqp
+    pins' sizes; the second part adds 0 … n − r₁ directions; both parts of clear rank): ZZᵀ
+    to ``tol`` (1e-12 float64, 1e-4 float32; measured 8.6e-15 and 1.9e-6; 9 of
+    the 24 add directions). The Pallas kernel (interpret mode) continues the same way (the same
+    d, ZZᵀ to 1e-12, float64)."""
+    n = 15
+    rng = np.random.default_rng(11)
+    stacks = []
+    while len(stacks) < 24:  # 42 rows of rank r₁, then 45 rows adding 0…n − r₁ directions
+        A1 = _stacks(1, n=n, r=42, seed=int(rng.integers(1 << 30)))[0]
+        r1 = np.linalg.matrix_rank(A1)
+        r2 = int(rng.integers(0, n - r1 + 1))
+        basis = np.vstack([A1, rng.normal(size=(r2, n))])
+        A2 = rng.normal(size=(45, len(basis))) @ basis
+        A2 *= 10.0 ** rng.uniform(-2, 2, size=(45, 1))
+        A2[rng.uniform(size=45) < 0.3] = 0.0
+        A = np.vstack([A1, A2])
+        An = A / np.maximum(np.linalg.norm(A, axis=1, keepdims=True), 1e-300)
+        rank = np.linalg.matrix_rank(A)
+        if rank == r1 + r2 and np.linalg.svd(An, compute_uv=False)[rank - 1] >= 0.03:
+            stacks.append(A)
+    R = jnp.asarray(np.stack(stacks), dtype)
+    thr = 1e-11
+
+    def both(R):
+        _, _, prior = nullspace.extend_null_basis(R[:42], n, thr, "gram_schmidt")
+        Ze, de, basis = nullspace.extend_null_basis(R, n, thr, "gram_schmidt", prior=prior)
+        Zd, dd = nullspace.null_basis(R, n, thr, "gram_schmidt")
+        return Ze, de, Zd, dd, prior.Q, basis.Q, basis.kept
+
+    Ze, de, Zd, dd, Q0, Q, kept = jax.jit(jax.vmap(both))(R)
+    assert np.array_equal(np.asarray(de), np.asarray(dd))
+    for i in range(24):
+        _check(stacks[i], Ze[i], de[i], tol)
+    np.testing.assert_allclose(_cols(np.asarray(Ze, float)), _cols(np.asarray(Zd, float)),
+                               rtol=0, atol=tol)
+    for i in range(24):  # the prior's directions carried over as they were
+        k0 = int(np.count_nonzero(np.abs(np.asarray(Q0[i])).sum(1)))
+        np.testing.assert_array_equal(np.asarray(Q[i, :k0]), np.asarray(Q0[i, :k0]))
+    assert np.array_equal(np.asarray(kept).sum(1), n - np.asarray(de))
+    if dtype == jnp.float64:
+        def kern(R):
+            _, _, prior = nullspace.extend_null_basis(R[:42], n, thr, "gram_schmidt")
+            Rn = R / jnp.linalg.norm(R, axis=1, keepdims=True).clip(1e-300)
+            new = Rn[42:]
+            E0 = jnp.eye(n, dtype=R.dtype)
+            for _ in range(2):
+                new = new - (new @ prior.Q.T) @ prior.Q
+                E0 = E0 - (E0 @ prior.Q.T) @ prior.Q
+            return nullspace.gram_schmidt_pallas(new, thr, interpret=True,
+                                                 init=(E0, prior.Q, prior.kept))
+
+        Zk, fk, _, _ = jax.jit(jax.vmap(kern))(R)
+        assert np.array_equal(n - np.asarray(fk).sum(1), n - np.asarray(de))
+        np.testing.assert_allclose(_cols(np.asarray(Zk)), _cols(np.asarray(Ze)), rtol=0,
+                                   atol=1e-12)
+
+
+@pytest.mark.timeout(120)
+def test_extended_basis_derivative_matches_finite_differences():
+    """The projector of an extended basis, d(ZZᵀ)/dR along a rank-preserving direction of
+    the whole stack (first part and second), vs central differences (step 1e-6) to 1e-6
+    relative to the largest entry, on 5 stacks of rank 4 + 5 in 15 columns: the derivative
+    flows through the prior rows too (the RowBasis itself carries none)."""
+    rng = np.random.default_rng(4)
+    n = 15
+
+    def proj(R):
+        _, _, prior = nullspace.extend_null_basis(R[:8], n, 1e-11, "gram_schmidt")
+        Z = nullspace.extend_null_basis(R, n, 1e-11, "gram_schmidt", prior=prior)[0]
+        return Z @ Z.T
+
+    proj = jax.jit(proj)
+    for _ in range(5):
+        B, C = rng.normal(size=(4, n)), rng.normal(size=(5, n))
+        W, V = rng.normal(size=(4, 4)), rng.normal(size=(3, 9))
+        dB, dC = rng.normal(size=B.shape), rng.normal(size=C.shape)
+
+        def stack(B, C, W=W, V=V):
+            return np.vstack([B, W @ B, C, V @ np.vstack([B, C])])
+
+        R, dR = stack(B, C), stack(dB, dC)
+        _, t = jax.jvp(proj, (jnp.asarray(R),), (jnp.asarray(dR),))
+        eps = 1e-6
+        fd = (proj(jnp.asarray(R + eps * dR)) - proj(jnp.asarray(R - eps * dR))) / (2 * eps)
+        err = float(jnp.max(jnp.abs(t - fd)))
+        assert err <= 1e-6 * float(jnp.max(jnp.abs(fd))), err
+        with pytest.raises(ValueError, match="prior.rows"):
+            _, _, prior = nullspace.extend_null_basis(jnp.asarray(R), n, 1e-11, "gram_schmidt")
+            nullspace.extend_null_basis(jnp.asarray(R[:5]), n, 1e-11, "gram_schmidt",
+                                        prior=prior)
+
+
 def test_empty_and_full_rank_rows():
     """No pins → the identity; full-rank pins → d = 0 and Z = 0; zero rows are ignored."""
     n = 6
@@ -208,16 +306,24 @@ def test_projector_derivative_matches_finite_differences(method):
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize("rows,n", [(87, 15), (57, 30)])
-def test_pallas_kernel_lowers_to_triton(rows, n):
+@pytest.mark.parametrize("rows,n,init", [(87, 15, False), (57, 30, False), (45, 15, True)])
+def test_pallas_kernel_lowers_to_triton(rows, n, init):
     """The kernel lowers for CUDA on this CPU-only machine (``jax.export``: the Pallas → Triton
     lowering runs here; only the GPU compile of its IR needs the device) at the cascade's
-    sizes: the rhqp regularization level's pins (87 × 15, block 128 × 16) and hqp's (57 × 30,
-    block 64 × 32)."""
+    sizes: the rhqp regularization level's pins (87 × 15, block 128 × 16), hqp's (57 × 30,
+    block 64 × 32) and the rhqp regularization level continued from level 2 (45 new rows,
+    block 64 × 16, with the prior's E, Q and mask as inputs)."""
     from jax import export
 
     R = jnp.zeros((4, rows, n), jnp.float32)
-    fn = jax.jit(jax.vmap(lambda R: nullspace.gram_schmidt_pallas(R, 1e-5)))
+    if init:
+        def one(R):
+            eye = jnp.eye(n, dtype=R.dtype)
+            return nullspace.gram_schmidt_pallas(R, 1e-5, init=(eye, 0 * eye, eye[0]))
+    else:
+        def one(R):
+            return nullspace.gram_schmidt_pallas(R, 1e-5)
+    fn = jax.jit(jax.vmap(one))
     with verified() as errors, jax.enable_x64(False):  # float32 as on a GPU
         exp = export.export(fn, platforms=["cuda"], disabled_checks=[
             export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")])(R)
