@@ -58,8 +58,9 @@ def padded_corpus_batch(C):
 def assert_same_solve(C, a, b):
     """``b`` (a batched QPSolution over the padded ``C``) against the reference solver's ``a``:
     the same statuses, finite x; on the SOLVED problems x as close to DAQP's exact solution as
-    ``a``'s (+1e-6 relative) where P is definite (SOLVED bounds the residuals, not |x − x*|,
-    and these levels are ill-conditioned), P x and the objective within 1e-6 relative of ``a``'s
+    ``a``'s (+1e-6 relative, + the spread between DAQP and Clarabel where it matters) where P
+    is definite (SOLVED bounds the residuals, not |x − x*|, and these levels are
+    ill-conditioned), P x and the objective within 1e-6 relative of ``a``'s
     where P is singular (the minimizer is not unique); primal residuals within 1e-6.
     Returns the number of SOLVED problems."""
     from hqp_jax import qp, reference
@@ -76,7 +77,14 @@ def assert_same_solve(C, a, b):
             if np.linalg.eigvalsh(P)[0] > 1e-8:
                 xr = reference.solve_reference(*(p[f] for f in FIELDS), solver="daqp")[0]
                 rel = lambda x, xr=xr: np.max(np.abs(x - xr)) / max(1.0, np.max(np.abs(xr)))
-                assert rel(xb) <= max(1e-6, rel(xa) + 1e-6), (p["kind"], rel(xb), rel(xa))
+                allowed = max(1e-6, rel(xa) + 1e-6)
+                if rel(xb) > allowed:
+                    # On the worst-conditioned levels (cond P ~1e6) the exact solvers disagree
+                    # by more than 1e-6 themselves (corpus seed 1, #44: DAQP vs Clarabel
+                    # 3.0e-6, vs ProxSuite 4.5e-6): allow that spread too.
+                    xc = reference.solve_reference(*(p[f] for f in FIELDS), solver="clarabel")[0]
+                    allowed += rel(xc)
+                assert rel(xb) <= allowed, (p["kind"], rel(xb), rel(xa), allowed)
             else:
                 f = lambda x, P=P, q=p["q"]: 0.5 * x @ P @ x + q @ x  # noqa: E731
                 assert np.max(np.abs(P @ (xa - xb))) <= 1e-6 * max(1.0, np.max(np.abs(P @ xa)))
