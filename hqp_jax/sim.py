@@ -65,6 +65,8 @@ TRACE_NAMES = (
     "prim_res",  # (T, K + 1) ADMM primal residual per QP
     "slack_norm",  # (T, K) ‖w_k‖ per task level
     "fast",  # (T, K + 1) bool per QP: the warm active set was certified (no interior point)
+    "n_free",  # (T, K + 1) int32 per QP: dimension of the null space it optimized over
+    "n_active",  # (T, K + 1) int32 per QP: bound rows it froze (active, multiplier non-zero)
 )
 
 # Name of the env axis of every batched function here (``jax.vmap(axis_name=BATCH_AXIS)``): a
@@ -421,6 +423,8 @@ def rollout(
             "status": lambda: status,
             "prim_res": lambda: prim.astype(dtype),
             "fast": lambda: fast,
+            "n_free": lambda: jnp.stack([li.n_free for li in info.levels]),
+            "n_active": lambda: jnp.stack([li.n_active for li in info.levels]),
             "slack_norm": lambda: jnp.stack(
                 [jnp.linalg.norm(li.slack) for li in info.levels[:k_task]]
             ) if info.levels else jnp.zeros(k_task, dtype),

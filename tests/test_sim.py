@@ -23,7 +23,8 @@ from hqp_jax import robot as robot_mod
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 STEPS = 50
-TRACES = ("qpos", "tau", "ee_pos", "ee_pos_des", "ee_err", "status", "fast")
+TRACES = ("qpos", "tau", "ee_pos", "ee_pos_des", "ee_err", "status", "fast", "n_free",
+          "n_active")
 
 
 @pytest.fixture(scope="module")
@@ -91,6 +92,12 @@ def test_vmapped_rollout_shapes_and_metrics(setup, clean):
     assert tr["fast"].shape == (b, STEPS, len(setup[2].levels) + 1)
     assert np.all(m.n_full_solve == np.sum(~np.all(tr["fast"], axis=-1), axis=1))
     assert np.all(m.max_prim_res < 1e-6)
+    # null-space dimensions: level 1 optimizes over all nv, each level over a subspace of the
+    # one above; frozen bound rows never exceed the rows there are
+    nfree, nact = tr["n_free"], tr["n_active"]
+    assert nfree.shape == nact.shape == tr["fast"].shape
+    assert np.all(nfree[..., 0] == nv) and np.all(np.diff(nfree, axis=-1) <= 0)
+    assert np.all((nact >= 0) & (nact <= 2 * nv))
     # the torque respects the limits
     assert np.all(np.abs(tr["tau"]) <= lim + 1e-9)
     # same inputs → same result, bit for bit
