@@ -19,7 +19,10 @@ Two ways to solve it, the same answer to round-off:
   step, plus the refinement solves).
 * ``"sweep"`` — the explicit inverse by Gauss–Jordan sweeps with diagonal pivoting (each sweep
   on the largest remaining |diagonal|: a symmetric order, valid for quasi-definite K_r), then
-  every solve is a matrix–vector product. On a GPU it runs
+  every solve is a matrix–vector product. Indices decoupled from the rest (empty held-row
+  slots, reduced variables beyond the level's null-space dimension) are inverted in closed
+  form and skipped, so a level sweeps only its d + h coupled indices (a counted loop with a
+  dynamic trip count; :func:`_sweep_inverse`). On a GPU it runs
   as one Pallas (Triton) kernel per batch, one env per program with its N×N block (N padded to
   a power of two) in registers; elsewhere as plain JAX (the same arithmetic, used by the CPU
   tests as the kernel's reference).
