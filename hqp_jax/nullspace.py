@@ -189,6 +189,8 @@ def _primal(Rn, prior, rank_tol, method, prior_rows):
     else:
         Q0, kept0 = prior
         new = Rn[prior_rows:]
+        if new.shape[0] == 0:  # nothing added: one zero row (ignored) keeps the shapes valid
+            new = jnp.zeros((1, Rn.shape[1]), Rn.dtype)
         E0 = jnp.eye(Rn.shape[1], dtype=Rn.dtype)
         for _ in range(2):  # Gram–Schmidt twice, as for every accepted direction
             new = new - (new @ Q0.T) @ Q0

@@ -211,7 +211,9 @@ def test_extended_basis_derivative_matches_finite_differences():
     """The projector of an extended basis, d(ZZᵀ)/dR along a rank-preserving direction of
     the whole stack (first part and second), vs central differences (step 1e-6) to 1e-6
     relative to the largest entry, on 5 stacks of rank 4 + 5 in 15 columns: the derivative
-    flows through the prior rows too (the RowBasis itself carries none)."""
+    flows through the prior rows too (the RowBasis itself carries none). A prior that already
+    covers every row gives the direct basis (d = 6, ZZᵀ to 1e-12), and one claiming more rows
+    than the stack has is refused."""
     rng = np.random.default_rng(4)
     n = 15
 
@@ -235,6 +237,13 @@ def test_extended_basis_derivative_matches_finite_differences():
         fd = (proj(jnp.asarray(R + eps * dR)) - proj(jnp.asarray(R - eps * dR))) / (2 * eps)
         err = float(jnp.max(jnp.abs(t - fd)))
         assert err <= 1e-6 * float(jnp.max(jnp.abs(fd))), err
+        # a prior that already covers every row: the same basis as a direct run
+        _, _, full = nullspace.extend_null_basis(jnp.asarray(R), n, 1e-11, "gram_schmidt")
+        Zs, ds, _ = nullspace.extend_null_basis(jnp.asarray(R), n, 1e-11, "gram_schmidt",
+                                                prior=full)
+        Zd, dd = nullspace.null_basis(jnp.asarray(R), n, 1e-11, "gram_schmidt")
+        assert int(ds) == int(dd) == n - 9
+        np.testing.assert_allclose(np.asarray(Zs @ Zs.T), np.asarray(Zd @ Zd.T), atol=1e-12)
         with pytest.raises(ValueError, match="prior.rows"):
             _, _, prior = nullspace.extend_null_basis(jnp.asarray(R), n, 1e-11, "gram_schmidt")
             nullspace.extend_null_basis(jnp.asarray(R[:5]), n, 1e-11, "gram_schmidt",
