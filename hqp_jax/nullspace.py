@@ -191,10 +191,7 @@ def _primal(Rn, prior, rank_tol, method, prior_rows):
         new = Rn[prior_rows:]
         if new.shape[0] == 0:  # nothing added: one zero row (ignored) keeps the shapes valid
             new = jnp.zeros((1, Rn.shape[1]), Rn.dtype)
-        E0 = jnp.eye(Rn.shape[1], dtype=Rn.dtype)
-        for _ in range(2):  # Gram–Schmidt twice, as for every accepted direction
-            new = new - (new @ Q0.T) @ Q0
-            E0 = E0 - (E0 @ Q0.T) @ Q0
+        new, E0 = continued_rows(new, Q0)
         Z, free, Q, kept = gram_schmidt(new, rank_tol, (E0, Q0, kept0))
 
     def pinv(v):
@@ -203,6 +200,17 @@ def _primal(Rn, prior, rank_tol, method, prior_rows):
         return Q.T @ jnp.linalg.solve(S, B.T @ v)
 
     return Z, free, Q, kept, pinv
+
+
+def continued_rows(new: jax.Array, Q0: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The new rows (r, n) and the coordinate candidates ``I`` projected off the orthonormal
+    prior directions ``Q0`` (rows; zero rows unused), twice (Gram–Schmidt twice): the ``Rn``
+    and ``E`` of :func:`gram_schmidt`'s ``init``."""
+    E0 = jnp.eye(new.shape[1], dtype=new.dtype)
+    for _ in range(2):
+        new = new - (new @ Q0.T) @ Q0
+        E0 = E0 - (E0 @ Q0.T) @ Q0
+    return new, E0
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(2, 3, 4))

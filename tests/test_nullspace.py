@@ -192,11 +192,7 @@ def test_extended_basis_spans_the_direct_one(dtype, tol):
         def kern(R):
             _, _, prior = nullspace.extend_null_basis(R[:42], n, thr, "gram_schmidt")
             Rn = R / jnp.linalg.norm(R, axis=1, keepdims=True).clip(1e-300)
-            new = Rn[42:]
-            E0 = jnp.eye(n, dtype=R.dtype)
-            for _ in range(2):
-                new = new - (new @ prior.Q.T) @ prior.Q
-                E0 = E0 - (E0 @ prior.Q.T) @ prior.Q
+            new, E0 = nullspace.continued_rows(Rn[42:], prior.Q)
             return nullspace.gram_schmidt_pallas(new, thr, interpret=True,
                                                  init=(E0, prior.Q, prior.kept))
 
