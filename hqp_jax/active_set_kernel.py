@@ -102,7 +102,7 @@ def _step(P, q, A, l, u, lower, upper, x_ref, *, n: int, m: int, cap: int, refin
     d = jnp.where(var, reg, jnp.where(iK < n + cap, -reg * act, 0.0))
     pull = jnp.where(var, reg * x_ref, 0.0)
     # the padding (K0 = I there, d = rhs = 0) keeps w = 0
-    w = kkt._sweep_solve(K0, d, rhs, pull, refine, n + cap, loop=True)
+    w = kkt._sweep_solve(K0, d, rhs, pull, refine, n + cap)
     x = jnp.where(var, w, 0.0)
 
     # scatter the slots' multipliers back to their rows

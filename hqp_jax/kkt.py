@@ -91,23 +91,22 @@ def solve(K0: jax.Array, reg: jax.Array, rhs: jax.Array, pull: jax.Array, refine
     return sweep_jax(K0, reg, rhs, pull, refine)
 
 
-def _sweep_inverse(a: jax.Array, n: int, loop: bool = False,
-                   skip_decoupled: bool = False) -> jax.Array:
+def _sweep_inverse(a: jax.Array, n: int, skip_decoupled: bool = True) -> jax.Array:
     """``n`` Gauss–Jordan sweeps of ``a`` (N, N), each on the largest remaining |diagonal| of
     the first ``n`` indices: for a matrix whose trailing N − n block is the identity and
     decoupled (the padding), the result is ``a⁻¹``. Valid without row exchanges for a
     quasi-definite or a positive definite ``a``. Written with masks only (no dynamic
-    indexing), so the same code lowers to a Triton kernel. ``loop``: the sweeps in one
-    ``lax.fori_loop`` (the same arithmetic; a smaller program) instead of unrolled.
+    indexing), so the same code lowers to a Triton kernel; the sweeps run in one counted
+    ``lax.fori_loop`` (``scf.for`` in Triton).
 
-    ``skip_decoupled`` (implies ``loop``): an index whose row and column are zero off the
-    diagonal is swept in closed form first (its sweep only replaces ``a_kk`` by ``1/a_kk``,
-    and it commutes with every other sweep: its zeros stay zero), and the loop runs only the
-    remaining sweeps, a dynamic trip count. In the cascade's KKT systems those are the empty
-    held-row slots and the reduced variables beyond the level's null-space dimension (exact
-    zeros of ``Z``), so a level with ``d`` free directions and ``h`` held rows sweeps
-    ``d + h`` times, not ``n + capacity``: on the rhqp robot ~18, ~4 and ~0 of 30 for
-    levels 1, 2 and the regularization."""
+    ``skip_decoupled`` (the default; ``False`` only as the tests' reference): an index whose
+    row and column are zero off the diagonal is swept in closed form first (its sweep only
+    replaces ``a_kk`` by ``1/a_kk``, and it commutes with every other sweep: its zeros stay
+    zero), and the loop runs only the remaining sweeps, a dynamic trip count. In the
+    cascade's KKT systems those are the empty held-row slots and the reduced variables
+    beyond the level's null-space dimension (exact zeros of ``Z``), so a level with ``d``
+    free directions and ``h`` held rows sweeps ``d + h`` times, not ``n + capacity``: on the
+    rhqp robot ~18, ~4 and ~0 of 30 for levels 1, 2 and the regularization."""
     N = a.shape[0]
     rows = jax.lax.broadcasted_iota(jnp.int32, (N, N), 0)
     cols = jax.lax.broadcasted_iota(jnp.int32, (N, N), 1)
@@ -139,19 +138,14 @@ def _sweep_inverse(a: jax.Array, n: int, loop: bool = False,
         a = jnp.where((rows == cols) & dec[None, :], inv[None, :], a)
         done = jnp.where(dec, 1, done)
         return jax.lax.fori_loop(0, n - jnp.sum(dec.astype(jnp.int32)), sweep, (a, done))[0]
-    if loop:
-        return jax.lax.fori_loop(0, n, sweep, (a, done))[0]
-    for i in range(n):
-        a, done = sweep(i, (a, done))
-    return a
+    return jax.lax.fori_loop(0, n, sweep, (a, done))[0]
 
 
-def _sweep_solve(K0, reg, rhs, pull, refine, n, loop: bool = False,
-                 skip_decoupled: bool = True):
+def _sweep_solve(K0, reg, rhs, pull, refine, n, skip_decoupled: bool = True):
     N = K0.shape[0]
     eye = jax.lax.broadcasted_iota(jnp.int32, (N, N), 0) == jax.lax.broadcasted_iota(
         jnp.int32, (N, N), 1)
-    Kinv = _sweep_inverse(K0 + jnp.where(eye, reg[None, :], 0.0), n, loop, skip_decoupled)
+    Kinv = _sweep_inverse(K0 + jnp.where(eye, reg[None, :], 0.0), n, skip_decoupled)
     w = jnp.sum(Kinv * (rhs + pull)[None, :], axis=1)
     for _ in range(refine):
         res = rhs - jnp.sum(K0 * w[None, :], axis=1)

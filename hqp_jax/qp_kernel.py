@@ -136,7 +136,7 @@ def _clip_scale(s):
 
 def _inverse(K, n, eye, pad):
     """``K⁻¹`` of a positive definite (N, N) block whose padded part is decoupled."""
-    return kkt._sweep_inverse(jnp.where(pad, jnp.where(eye, 1.0, 0.0), K), n, loop=True)
+    return kkt._sweep_inverse(jnp.where(pad, jnp.where(eye, 1.0, 0.0), K), n)
 
 
 def _cholesky(K, n, eye, pad):

@@ -58,10 +58,9 @@ def test_skipping_decoupled_indices_changes_nothing(dtype):
     """The sweep with its decoupled indices inverted in closed form and skipped (the default:
     empty slots, and reduced variables beyond a level's null-space dimension, made here by
     zeroing 0…14 of the 15 variables' rows and columns of P and A) returns the same inverse as
-    all ``n`` sweeps in the same loop form, bit for bit (a decoupled sweep subtracts exact
+    all ``n`` sweeps in the same loop, bit for bit (a decoupled sweep subtracts exact
     zeros elsewhere), in float64 and float32, plain JAX and the Pallas kernel (interpret
-    mode). (The unrolled form of the same sweeps differs in the last bits by the compiler's
-    fused multiply-adds: 3.9e-7 relative on these systems, whose entries reach 1/δ.)"""
+    mode)."""
     delta = 1e-10 if dtype == jnp.float64 else 1e-6  # as qp.active_set_solve sets it
     K0, reg, rhs, pull = _systems(16, 15, 15, seed=9, delta=delta)
     rng = np.random.default_rng(9)
@@ -72,10 +71,10 @@ def test_skipping_decoupled_indices_changes_nothing(dtype):
     K0, reg, rhs, pull = (jnp.asarray(a, dtype) for a in (K0, reg, rhs, pull))
     eye = jnp.eye(30, dtype=dtype)
     Kr = K0 + eye * reg[:, None, :]
-    full = jax.vmap(lambda a: kkt._sweep_inverse(a, 30, loop=True))(Kr)
-    skip = jax.vmap(lambda a: kkt._sweep_inverse(a, 30, skip_decoupled=True))(Kr)
+    full = jax.vmap(lambda a: kkt._sweep_inverse(a, 30, skip_decoupled=False))(Kr)
+    skip = jax.vmap(lambda a: kkt._sweep_inverse(a, 30))(Kr)
     np.testing.assert_array_equal(np.asarray(skip), np.asarray(full))
-    ref = jax.vmap(lambda *a: kkt._sweep_solve(*a, 1, 30, loop=True, skip_decoupled=False))(
+    ref = jax.vmap(lambda *a: kkt._sweep_solve(*a, 1, 30, skip_decoupled=False))(
         K0, reg, rhs, pull)
     pa = jax.vmap(lambda *a: kkt.sweep_pallas(*a, 1, interpret=True))(K0, reg, rhs, pull)
     # The kernel against its plain-JAX reference: last-bit differences of the interpreter's
