@@ -168,7 +168,7 @@ def extend_null_basis(R: jax.Array, n_x: int, rank_tol: float, method: str = "ei
 
 def _primal(Rn, prior, rank_tol, method, prior_rows):
     """``(Z, free, Q, kept, Rpinv_op)``: Rpinv_op(v) applies ``R̂⁺`` (on the kept row space)
-    to (r, ·); ``Q``, ``kept`` only meaningful for the Gram–Schmidt methods."""
+    to (r, ·); ``Q``, ``kept`` are ``None`` for eigh (it has no row basis to continue from)."""
     if method == "eigh":
         lam, V = jnp.linalg.eigh(Rn.T @ Rn)
         free = lam <= rank_tol * jnp.maximum(1.0, lam[-1])
@@ -178,8 +178,7 @@ def _primal(Rn, prior, rank_tol, method, prior_rows):
             inv = jnp.where(free, 0.0, 1.0 / jnp.where(free, 1.0, lam))  # G⁺ on the row space
             return (V * inv[None, :]) @ (V.T @ (Rn.T @ v))
 
-        zero = jnp.zeros_like(Z)
-        return Z, free.astype(Rn.dtype), zero, zero[0], pinv
+        return Z, free.astype(Rn.dtype), None, None, pinv
     if method == "native":
         from hqp_jax import native
 
@@ -228,7 +227,9 @@ def _basis_normalized_jvp(rank_tol, method, prior_rows, primals, tangents):
     dZ = -pinv(dRn @ Z)
     # Q's tangent is not carried (RowBasis): the next extension differentiates through the
     # full stack. free and kept are piecewise constant.
-    zero = jnp.zeros_like
+    def zero(a):
+        return None if a is None else jnp.zeros_like(a)
+
     return (Z, free, Q, kept), (dZ, zero(free), zero(Q), zero(kept))
 
 
