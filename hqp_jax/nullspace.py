@@ -127,8 +127,9 @@ def extend_null_basis(R: jax.Array, n_x: int, rank_tol: float, method: str = "ei
     The cascade's pins grow level by level: the regularization level keeps every row level 2
     kept plus level 2's own. With ``prior`` (the basis :func:`extend_null_basis` returned for
     ``R[:prior.rows]``) the plain and Pallas Gram–Schmidt reduce only the new rows: they are
-    projected off the prior directions first (twice, ``R̂ − (R̂ Qᵀ) Q``), the coordinate
-    candidates likewise (``I − QᵀQ``), and the row phase continues from the prior's count.
+    projected off the prior directions first, inside the kernel (twice, ``R̂ − (R̂ Qᵀ) Q``,
+    :func:`project_off`), the coordinate candidates likewise (``I − QᵀQ``), and the row
+    phase continues from the prior's count.
     The rank test is the one of a direct run (each row's residual² after removing the
     accepted directions, against ``rank_tol``, on rows normalized in the full space); only the
     pivot order differs (the prior rows first, which is the hierarchy's order), so the basis
@@ -186,12 +187,10 @@ def _primal(Rn, prior, rank_tol, method, prior_rows):
     elif prior is None:
         Z, free, Q, kept = gram_schmidt(Rn, rank_tol)
     else:
-        Q0, kept0 = prior
         new = Rn[prior_rows:]
         if new.shape[0] == 0:  # nothing added: one zero row (ignored) keeps the shapes valid
             new = jnp.zeros((1, Rn.shape[1]), Rn.dtype)
-        new, E0 = continued_rows(new, Q0)
-        Z, free, Q, kept = gram_schmidt(new, rank_tol, (E0, Q0, kept0))
+        Z, free, Q, kept = gram_schmidt(new, rank_tol, prior)
 
     def pinv(v):
         B = Rn @ Q.T  # (r, n): the rows in the accepted directions (zero columns elsewhere)
@@ -201,15 +200,14 @@ def _primal(Rn, prior, rank_tol, method, prior_rows):
     return Z, free, Q, kept, pinv
 
 
-def continued_rows(new: jax.Array, Q0: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """The new rows (r, n) and the coordinate candidates ``I`` projected off the orthonormal
-    prior directions ``Q0`` (rows; zero rows unused), twice (Gram–Schmidt twice): the ``Rn``
-    and ``E`` of :func:`gram_schmidt`'s ``init``."""
-    E0 = jnp.eye(new.shape[1], dtype=new.dtype)
+def project_off(X: jax.Array, Q0: jax.Array) -> jax.Array:
+    """The rows of ``X`` (r, n) projected off the orthonormal directions ``Q0`` (rows; zero
+    rows unused), twice (Gram–Schmidt twice): ``X − (X Q0ᵀ) Q0``. Full float32 products
+    (``HIGHEST``: in a Triton kernel an IEEE ``dot``, not TF32)."""
+    hi = jax.lax.Precision.HIGHEST
     for _ in range(2):
-        new = new - (new @ Q0.T) @ Q0
-        E0 = E0 - (E0 @ Q0.T) @ Q0
-    return new, E0
+        X = X - jnp.dot(jnp.dot(X, Q0.T, precision=hi), Q0, precision=hi)
+    return X
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(2, 3, 4))
@@ -243,9 +241,10 @@ def gram_schmidt(Rn: jax.Array, rank_tol: float, init=None):
     Args:
         Rn: (r, n) unit or zero rows.
         rank_tol: threshold on a pivot's residual².
-        init: optional ``(E, Q, kept)`` to continue from (:func:`extend_null_basis`): the
-            coordinate candidates (n, n) and ``Rn`` already projected off the ``sum(kept)``
-            directions ``Q`` (n, n).
+        init: optional ``(Q, kept)`` to continue from (:func:`extend_null_basis`): the
+            ``sum(kept)`` accepted directions ``Q`` (n, n) of earlier rows. ``Rn`` (the new
+            rows) and the coordinate candidates are projected off them first
+            (:func:`project_off`), inside the kernel on a GPU.
 
     Returns:
         Z: (n, n) null-space basis, first ``n − k`` columns orthonormal, the rest zero.
@@ -270,13 +269,14 @@ def _gram_schmidt(Rn: jax.Array, n: int, rank_tol: float, init=None, r: int | No
     sq_r = jax.lax.broadcasted_iota(jnp.int32, (N, N), 0)
     sq_c = jax.lax.broadcasted_iota(jnp.int32, (N, N), 1)
     idx = jax.lax.broadcasted_iota(jnp.int32, (N,), 0)
+    E = jnp.where((sq_r == sq_c) & (sq_r < n), 1.0, 0.0).astype(dt)  # candidates e_j, j < n
     if init is None:
-        E = jnp.where((sq_r == sq_c) & (sq_r < n), 1.0, 0.0).astype(dt)  # candidates e_j, j < n
         Q = jnp.zeros((N, N), dt)
         k = jnp.zeros((), jnp.int32)
     else:
-        E, Q, kept = init
+        Q, kept = init
         k = jnp.sum(kept).astype(jnp.int32)
+        Rn, E = project_off(Rn, Q), project_off(E, Q)
 
     def orth(v, B, axis):
         # v − Bᵀ(B v) with B's directions along ``axis`` (0: rows of B, 1: columns of B)
@@ -350,16 +350,16 @@ def gram_schmidt_pallas(Rn: jax.Array, rank_tol: float, interpret: bool = False,
 
         args = (Rpad,)
     else:
-        E, Q, kept = init
+        Q, kept = init
 
-        def kernel(r_ref, e_ref, q0_ref, k0_ref, z_ref, f_ref, q_ref, k_ref):
+        def kernel(r_ref, q0_ref, k0_ref, z_ref, f_ref, q_ref, k_ref):
             z_ref[...], f_ref[...], q_ref[...], k_ref[...] = _gram_schmidt(
-                r_ref[...], n, rank_tol, (e_ref[...], q0_ref[...], k0_ref[...]), r)
+                r_ref[...], n, rank_tol, (q0_ref[...], k0_ref[...]), r)
 
         def pad(a):
             return jnp.zeros((N,) * a.ndim, a.dtype).at[tuple(slice(0, n) for _ in a.shape)].set(a)
 
-        args = (Rpad, pad(E), pad(Q), pad(kept))
+        args = (Rpad, pad(Q), pad(kept))
     call = pl.pallas_call(kernel, out_shape=(sq, vec, sq, vec), interpret=interpret, **params)
     Z, free, Q, kept = call(*args)
     return Z[:n, :n], free[:n], Q[:n, :n], kept[:n]

@@ -192,9 +192,8 @@ def test_extended_basis_spans_the_direct_one(dtype, tol):
         def kern(R):
             _, _, prior = nullspace.extend_null_basis(R[:42], n, thr, "gram_schmidt")
             Rn = R / jnp.linalg.norm(R, axis=1, keepdims=True).clip(1e-300)
-            new, E0 = nullspace.continued_rows(Rn[42:], prior.Q)
-            return nullspace.gram_schmidt_pallas(new, thr, interpret=True,
-                                                 init=(E0, prior.Q, prior.kept))
+            return nullspace.gram_schmidt_pallas(Rn[42:], thr, interpret=True,
+                                                 init=(prior.Q, prior.kept))
 
         Zk, fk, _, _ = jax.jit(jax.vmap(kern))(R)
         assert np.array_equal(n - np.asarray(fk).sum(1), n - np.asarray(de))
@@ -317,14 +316,16 @@ def test_pallas_kernel_lowers_to_triton(rows, n, init):
     lowering runs here; only the GPU compile of its IR needs the device) at the cascade's
     sizes: the rhqp regularization level's pins (87 × 15, block 128 × 16), hqp's (57 × 30,
     block 64 × 32) and the rhqp regularization level continued from level 2 (45 new rows,
-    block 64 × 16, with the prior's E, Q and mask as inputs)."""
+    block 64 × 16, with the prior's Q and mask as inputs: the kernel projects the rows and the
+    coordinate candidates off Q with Triton ``dot``s, which must be IEEE float32, not TF32 —
+    Triton prints ``inputPrecision = tf32`` on a TF32 dot and nothing on an IEEE one)."""
     from jax import export
 
     R = jnp.zeros((4, rows, n), jnp.float32)
     if init:
         def one(R):
             eye = jnp.eye(n, dtype=R.dtype)
-            return nullspace.gram_schmidt_pallas(R, 1e-5, init=(eye, 0 * eye, eye[0]))
+            return nullspace.gram_schmidt_pallas(R, 1e-5, init=(0 * eye, eye[0]))
     else:
         def one(R):
             return nullspace.gram_schmidt_pallas(R, 1e-5)
@@ -334,6 +335,9 @@ def test_pallas_kernel_lowers_to_triton(rows, n, init):
             export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")])(R)
     assert errors.lowered == 1 and errors == []
     assert exp.mlir_module().count("xla.gpu.triton") == 1
+    triton = str(errors.modules[0])
+    assert triton.count("tt.dot ") == (8 if init else 0)  # 2 × 2 products, rows and candidates
+    assert "tf32" not in triton
 
 
 def test_resolve():
