@@ -16,8 +16,10 @@ compilation), best-of-``--repeats`` wall time of a run after a warm-up run, env-
 and the device memory stats (``peak_bytes_in_use`` where the backend reports it), and what the
 controlled rollouts achieved (``quality``: frame RMS / max error, not-solved share, saturation,
 non-finite envs), so that settings compare on more than speed. ``--trace DIR``: one more run
-under ``jax.profiler``, its device kernel time per env-step by the controller's ``hqp.*``
-named scopes (``kernels``; see :func:`kernel_breakdown`). ``--largest``: then the largest batch
+of each rollout under ``jax.profiler``, its device kernel time per env-step by the controller's
+``hqp.*`` named scopes, and on a GPU the idle gaps between kernels keyed by the kernels on
+either side, and how much kernel time the CUDA graphs hold against their span (``kernels``;
+see :func:`kernel_breakdown`, :func:`idle_gaps`). ``--largest``: then the largest batch
 that fits the device's memory, found from the compiled programs' memory analysis and measured
 (``largest_search``; on the CPU, whose rollouts run in ``lax.map`` chunks of 64 envs, memory
 grows slower than the line through unchunked batches, so the batch found there is a lower
@@ -89,8 +91,10 @@ def parse_args(argv=None):
     p.add_argument("--skip-physics", action="store_true", help="no physics-only baseline")
     p.add_argument("--quick", action="store_true", help="tiny sizes (CPU smoke test)")
     p.add_argument("--trace", metavar="DIR",
-                   help="also run each controlled rollout once under jax.profiler and report "
-                        "its device kernel time by the controller's named scopes (hqp.*)")
+                   help="also run each rollout (controlled and physics-only) once under "
+                        "jax.profiler and report its device kernel time by the controller's "
+                        "named scopes (hqp.*) and, on a GPU, the device's idle gaps by the "
+                        "kernels around them")
     p.add_argument("--largest", action="store_true",
                    help="after --batches, find the largest batch that fits and measure it: "
                         "predicted from the measured batches' compiled memory (arguments + "
@@ -207,6 +211,60 @@ def self_times(evs: list, nested_only_in_command_buffers: bool) -> float:
     return interval_union((e[0], e[1]) for e in evs)
 
 
+def short_scope(key: str) -> str:
+    """A scope key without the ``hqp.controller/hqp.cascade/`` prefix and the ``hqp.``s."""
+    return key.replace("hqp.controller/", "").replace("hqp.cascade/", "").replace("hqp.", "")
+
+
+def command_buffer_cover(evs: list) -> tuple[float, float]:
+    """``(span, inner)`` of one GPU stream line: the summed duration of its ``command_buffer*``
+    events (CUDA graphs) and of the kernels that lie within one. ``inner > span`` means the
+    graphs ran kernels concurrently (a graph keeps the HLO's dependency DAG, not its order)."""
+    cbs = sorted((e[0], e[1]) for e in evs if e[2].startswith("command_buffer"))
+    starts = [c[0] for c in cbs]
+    inner = 0.0
+    for a, b, op, dur in evs:
+        if op.startswith("command_buffer"):
+            continue
+        i = int(np.searchsorted(starts, a, side="right")) - 1
+        if i >= 0 and cbs[i][0] <= a and b <= cbs[i][1]:
+            inner += dur
+    return float(sum(b - a for a, b in cbs)), inner
+
+
+def idle_gaps(evs: list, top: int = 12) -> dict:
+    """Where a device sat idle: every gap in the union of its kernels' intervals, keyed by the
+    pair (the key of the event that ended last before it → the key of the event after it).
+
+    ``evs``: ``(start_ns, end_ns, key)`` of one device, all its stream lines together (events
+    inside a command buffer may be left in: they lie within its span). Returns the idle total
+    [ns], the number of gaps, their histogram (``hist``: count and total per size class, µs)
+    and the ``top`` pairs by idle total as ``(prev → next, ns, count)``. A gap is what the
+    device waited for before the next event could start: a launch, a host round trip (a while
+    loop's predicate, a conditional's branch index), a copy; reading both ends says which."""
+    pairs, total, n = {}, 0.0, 0
+    edges = (1e3, 5e3, 20e3, 100e3, np.inf)
+    hist = {e: [0, 0.0] for e in edges}
+    end, prev = -np.inf, None
+    for a, b, key in sorted(evs):
+        if prev is not None and a > end:
+            g = a - end
+            total, n = total + g, n + 1
+            k = f"{prev} -> {key}"
+            t, c = pairs.get(k, (0.0, 0))
+            pairs[k] = (t + g, c + 1)
+            cls = next(e for e in edges if g < e)
+            hist[cls][0] += 1
+            hist[cls][1] += g
+        if b > end:
+            end, prev = b, key
+    names = ["<1", "1-5", "5-20", "20-100", ">100"]
+    return dict(idle_ns=total, n_gaps=n,
+                hist={nm: dict(n=c, ns=t) for nm, (c, t) in zip(names, hist.values(), strict=True)},
+                top=[(k, t, c) for k, (t, c) in sorted(pairs.items(), key=lambda kv: -kv[1][0])
+                     [:top]])
+
+
 def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
                      untraced_s: float | None = None, depth: int = 6) -> dict:
     """Device time of one ``run()`` by named scope, from a ``jax.profiler`` trace.
@@ -218,7 +276,10 @@ def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
     ``(library kernels: no hlo_op)``, by kernel name in ``library_top``. Returns per scope the
     summed kernel time [ns], the same per env-step and the kernel launches per time step; plus
     the busy time (the union of the kernels' intervals) and the run's wall time, so that idle
-    gaps (launch latency, host work) show as their difference. Times are self times: an event
+    gaps (launch latency, host work) show as their difference; on a GPU ``idle`` (one
+    :func:`idle_gaps` per device) says where those gaps are, and ``command_buffer_span_ns`` /
+    ``command_buffer_kernels_ns`` (:func:`command_buffer_cover`) whether the graphs' kernels
+    overlap. Times are self times: an event
     that contains others on its line (a CPU loop thunk's body, a GPU command buffer's
     kernels) loses theirs (other GPU kernels that overlap are concurrent); with several
     devices they are summed over them. ``untraced_s`` (the timed run's wall time) gives
@@ -249,8 +310,10 @@ def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
     pd = ProfileData.from_file(path)
     gpu = [pl for pl in pd.planes if pl.name.startswith("/device:GPU")]
     by, unmatched, library, busy = {}, {}, {}, 0.0
+    gaps, cb_span, cb_inner = [], 0.0, 0.0
     for pl in gpu or [pl for pl in pd.planes if pl.name.startswith("/host:CPU")]:
         plane_ivs = []  # GPU busy: the union over the plane's stream lines
+        keyed = []  # GPU: (start, end, key) of the plane's events, for idle_gaps
         for line in pl.lines:
             if gpu and not line.name.startswith("Stream"):
                 continue  # derived lines ("XLA Ops", ...) repeat the stream's events
@@ -264,6 +327,11 @@ def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
                     op = LIBRARY
                 if op is not None:
                     evs.append([ev.start_ns, ev.end_ns, op, ev.duration_ns])
+            if gpu:
+                span, inner = command_buffer_cover(evs)
+                cb_span, cb_inner = cb_span + span, cb_inner + inner
+                keyed += [(e[0], e[1], e[2] if e[2].startswith("command_buffer") else
+                           short_scope(scope_key(scopes.get(e[2]), depth))) for e in evs]
             line_busy = self_times(evs, nested_only_in_command_buffers=bool(gpu))
             plane_ivs += [(e[0], e[1]) for e in evs]
             busy += 0.0 if gpu else line_busy  # CPU: per thread, summed
@@ -274,6 +342,8 @@ def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
                 t, n = by.get(key, (0.0, 0))
                 by[key] = (t + t_self, n + 1)
         busy += interval_union(plane_ivs) if gpu else 0.0  # GPU: per device, over its streams
+        if gpu:
+            gaps.append(idle_gaps(keyed))
     n_env_steps = batch * steps
     rows = {k: dict(ns=t, ns_per_env_step=t / n_env_steps, launches_per_step=n / steps)
             for k, (t, n) in sorted(by.items(), key=lambda kv: -kv[1][0])}
@@ -283,7 +353,26 @@ def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
                 wall_ns_per_env_step=1e9 * wall / n_env_steps, by_scope=rows,
                 unmatched_ns=sum(unmatched.values()),
                 unmatched_top=sorted(unmatched.items(), key=lambda kv: -kv[1])[:10],
-                library_top=sorted(library.items(), key=lambda kv: -kv[1])[:10])
+                library_top=sorted(library.items(), key=lambda kv: -kv[1])[:10],
+                command_buffer_span_ns=cb_span, command_buffer_kernels_ns=cb_inner,
+                idle=gaps)
+
+
+def print_idle(br: dict, n_env_steps: int, steps: int) -> None:
+    """The idle gaps and the command buffers' cover of a :func:`kernel_breakdown`, printed."""
+    if br["command_buffer_span_ns"]:
+        print(f"    command buffers: span {br['command_buffer_span_ns'] / n_env_steps:.1f} ns, "
+              f"kernels inside {br['command_buffer_kernels_ns'] / n_env_steps:.1f} ns "
+              "per env-step", file=sys.stderr)
+    for dev, g in enumerate(br["idle"]):
+        hist = ", ".join(f"{k} µs: {h['n'] / steps:.1f}/step {h['ns'] / n_env_steps:.1f} ns"
+                         for k, h in g["hist"].items() if h["n"])
+        print(f"    device {dev} idle {g['idle_ns'] / n_env_steps:.1f} ns per env-step in "
+              f"{g['n_gaps'] / steps:.1f} gaps per step ({hist}); largest by pair:",
+              file=sys.stderr)
+        for k, t, c in g["top"]:
+            print(f"    {t / n_env_steps:9.1f} ns  {c / steps:7.1f} gaps/step  {k[:150]}",
+                  file=sys.stderr)
 
 
 def quality(mt, steps):
@@ -446,23 +535,25 @@ def main(argv=None) -> int:
             mt = out.metrics
             rec["full_solve_frac"] = float(np.mean(np.asarray(mt.n_full_solve))) / steps
             rec["quality"] = quality(mt, steps)
-            if a.trace:
-                rec["kernels"] = br = kernel_breakdown(
-                    lambda: compiled(*args), hlo, os.path.join(a.trace, f"b{batch}"),
-                    batch, steps, untraced_s=best)
-                if "error" in br:
-                    print(f"[bench_gpu] --trace: {br['error']}", file=sys.stderr)
-                else:
-                    print(f"[bench_gpu] batch {batch} kernel time per env-step, traced run "
-                          f"(busy {br['busy_ns_per_env_step']:.0f} of wall "
-                          f"{br['wall_ns_per_env_step']:.0f} ns; untraced wall "
-                          f"{1e9 * best / (batch * steps):.0f} ns):", file=sys.stderr)
-                    for k, r in br["by_scope"].items():
-                        print(f"    {r['ns_per_env_step']:9.1f} ns  "
-                              f"{r['launches_per_step']:7.1f} launches/step  {k}", file=sys.stderr)
-                    for k, t in br["library_top"][:5]:
-                        print(f"    {t / (batch * steps):9.1f} ns  library kernel {k[:90]}",
-                              file=sys.stderr)
+        if a.trace:
+            name = f"b{batch}" if isinstance(out, sim.Rollout) else f"b{batch}_physics"
+            rec["kernels"] = br = kernel_breakdown(
+                lambda: compiled(*args), hlo, os.path.join(a.trace, name),
+                batch, steps, untraced_s=best)
+            if "error" in br:
+                print(f"[bench_gpu] --trace: {br['error']}", file=sys.stderr)
+            else:
+                print(f"[bench_gpu] {name} kernel time per env-step, traced run "
+                      f"(busy {br['busy_ns_per_env_step']:.0f} of wall "
+                      f"{br['wall_ns_per_env_step']:.0f} ns; untraced wall "
+                      f"{1e9 * best / (batch * steps):.0f} ns):", file=sys.stderr)
+                for k, r in br["by_scope"].items():
+                    print(f"    {r['ns_per_env_step']:9.1f} ns  "
+                          f"{r['launches_per_step']:7.1f} launches/step  {k}", file=sys.stderr)
+                for k, t in br["library_top"][:5]:
+                    print(f"    {t / (batch * steps):9.1f} ns  library kernel {k[:90]}",
+                          file=sys.stderr)
+                print_idle(br, batch * steps, steps)
         return rec
 
     def layout(batch):

@@ -136,3 +136,23 @@ def test_self_times_innermost_command_buffer_and_union():
     t = {e[2]: e[3] for e in evs}
     assert t == {"command_buffer_7": 3, "fusion.1": 4, "fusion.2": 3}
     assert bench_gpu.interval_union([(0, 10), (5, 12), (20, 21)]) == 13
+
+
+def test_idle_gaps_keys_each_gap_by_its_two_ends():
+    # [0, 10) a; [12, 15) b (gap 2: a -> b); [14, 30) cb with c inside; [40, 41) d (gap 10:
+    # cb -> d); an event inside the span never opens a gap
+    evs = [(0, 10, "a"), (12, 15, "b"), (14, 30, "command_buffer_1"), (16, 20, "c"),
+           (40, 41, "d"), (1, 5, "inner")]
+    g = bench_gpu.idle_gaps(evs)
+    assert g["idle_ns"] == 12 and g["n_gaps"] == 2
+    assert g["top"] == [("command_buffer_1 -> d", 10, 1), ("a -> b", 2, 1)]
+    assert g["hist"]["<1"]["n"] == 2  # both under 1 µs
+    assert bench_gpu.idle_gaps([])["idle_ns"] == 0
+
+
+def test_command_buffer_cover_counts_the_kernels_inside_graphs():
+    evs = [[0, 10, "command_buffer_1", 10], [1, 8, "fusion.1", 7], [2, 9, "fusion.2", 7],
+           [20, 25, "fusion.3", 5]]
+    assert bench_gpu.command_buffer_cover(evs) == (10.0, 14.0)  # 14 > 10: concurrent inside
+    assert bench_gpu.command_buffer_cover([[0, 5, "fusion.1", 5]]) == (0.0, 0.0)
+    assert bench_gpu.short_scope("hqp.controller/hqp.cascade/hqp.level1/hqp.qp") == "level1/qp"
