@@ -204,10 +204,13 @@ def project_off(X: jax.Array, Q0: jax.Array) -> jax.Array:
     """The rows of ``X`` (r, n) projected off the orthonormal directions ``Q0`` (rows; zero
     rows unused), twice (Gram–Schmidt twice): ``X − (X Q0ᵀ) Q0``. Full float32 products
     (``HIGHEST``: in a Triton kernel an IEEE ``dot``, not TF32)."""
+    return _off_once(_off_once(X, Q0), Q0)
+
+
+def _off_once(X: jax.Array, Q0: jax.Array) -> jax.Array:
+    """One pass of :func:`project_off`: ``X − (X Q0ᵀ) Q0``."""
     hi = jax.lax.Precision.HIGHEST
-    for _ in range(2):
-        X = X - jnp.dot(jnp.dot(X, Q0.T, precision=hi), Q0, precision=hi)
-    return X
+    return X - jnp.dot(jnp.dot(X, Q0.T, precision=hi), Q0, precision=hi)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(2, 3, 4))
@@ -276,7 +279,10 @@ def _gram_schmidt(Rn: jax.Array, n: int, rank_tol: float, init=None, r: int | No
     else:
         Q, kept = init
         k = jnp.sum(kept).astype(jnp.int32)
-        Rn, E = project_off(Rn, Q), project_off(E, Q)
+        # The candidates' first pass from the identity is E − QᵀQ exactly (E Qᵀ = Qᵀ: Q's
+        # columns ≥ n are zero), one product instead of two; the second pass as for the rows.
+        hi = jax.lax.Precision.HIGHEST
+        Rn, E = project_off(Rn, Q), _off_once(E - jnp.dot(Q.T, Q, precision=hi), Q)
 
     def orth(v, B, axis):
         # v − Bᵀ(B v) with B's directions along ``axis`` (0: rows of B, 1: columns of B)

@@ -336,7 +336,8 @@ def test_pallas_kernel_lowers_to_triton(rows, n, init):
     assert errors.lowered == 1 and errors == []
     assert exp.mlir_module().count("xla.gpu.triton") == 1
     triton = str(errors.modules[0])
-    assert triton.count("tt.dot ") == (8 if init else 0)  # 2 × 2 products, rows and candidates
+    # rows: 2 passes × 2 products; candidates: E − QᵀQ (1), then a pass (2)
+    assert triton.count("tt.dot ") == (7 if init else 0)
     assert "tf32" not in triton
 
 
