@@ -217,9 +217,10 @@ def short_scope(key: str) -> str:
 
 
 def command_buffer_cover(evs: list) -> tuple[float, float]:
-    """``(span, inner)`` of one GPU stream line: the summed duration of its ``command_buffer*``
-    events (CUDA graphs) and of the kernels that lie within one. ``inner > span`` means the
-    graphs ran kernels concurrently (a graph keeps the HLO's dependency DAG, not its order)."""
+    """``(span, inner)`` of one GPU's events: the summed duration of its ``command_buffer*``
+    events (CUDA graphs) and of the kernels that lie within one's interval. ``inner > span``
+    means the graphs ran kernels concurrently (a graph keeps the HLO's dependency DAG, not its
+    order)."""
     cbs = sorted((e[0], e[1]) for e in evs if e[2].startswith("command_buffer"))
     starts = [c[0] for c in cbs]
     inner = 0.0
@@ -328,8 +329,6 @@ def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
                 if op is not None:
                     evs.append([ev.start_ns, ev.end_ns, op, ev.duration_ns])
             if gpu:
-                span, inner = command_buffer_cover(evs)
-                cb_span, cb_inner = cb_span + span, cb_inner + inner
                 keyed += [(e[0], e[1], e[2] if e[2].startswith("command_buffer") else
                            short_scope(scope_key(scopes.get(e[2]), depth))) for e in evs]
             line_busy = self_times(evs, nested_only_in_command_buffers=bool(gpu))
@@ -342,7 +341,9 @@ def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
                 t, n = by.get(key, (0.0, 0))
                 by[key] = (t + t_self, n + 1)
         busy += interval_union(plane_ivs) if gpu else 0.0  # GPU: per device, over its streams
-        if gpu:
+        if gpu:  # over the plane's lines: a graph's kernels may run on other streams
+            span, inner = command_buffer_cover([[a, b, k, b - a] for a, b, k in keyed])
+            cb_span, cb_inner = cb_span + span, cb_inner + inner
             gaps.append(idle_gaps(keyed))
     n_env_steps = batch * steps
     rows = {k: dict(ns=t, ns_per_env_step=t / n_env_steps, launches_per_step=n / steps)
