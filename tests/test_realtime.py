@@ -20,7 +20,6 @@ STEPS = 300
 pytestmark = pytest.mark.timeout(600)
 
 
-@pytest.mark.offload  # ~40 s of compiling: runs in the child pytest (conftest.py)
 def test_realtime_two_stages_match_the_jitted_controller():
     rb = experiments._robot()
     m = rb.model

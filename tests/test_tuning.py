@@ -110,7 +110,6 @@ def _check_mode(name):
                                err_msg=name)
 
 
-@pytest.mark.offload  # ~1 min of compiling: runs in the child pytest (conftest.py)
 @pytest.mark.timeout(400)
 @pytest.mark.parametrize("name", ["fast_path", "ipm_implicit"])
 def test_three_level_cascade_step_gradient_matches_fd(name):
