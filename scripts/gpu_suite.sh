@@ -19,7 +19,9 @@
 #          early stop, in one call of < 9.5 min),
 #        cmdbuf (the rollouts with while loops and conditionals in CUDA graphs, and --largest),
 #        breakdown (the kernel breakdown with command buffers off at 65 536 and 16 384, and
-#          ADMM's; then the default with them on).
+#          ADMM's; then the default with them on),
+#        idle (the default at 16 384 traced with command buffers on: idle gaps and graph
+#          cover, controlled and physics-only; then float64).
 # The default and ADMM rollouts also print their kernel time by named scope (--trace).
 # Every step runs under its own `timeout` so that one slow step still leaves the others' JSON.
 # The GPU machine has no MuJoCo: see ../shared/gpu/README.md (wheels carried in .whl/). bench_qp's
@@ -155,6 +157,18 @@ case "$PHASE" in
       --trace /tmp/t64a --json "$OUT/nocb_64k_admm.json"
     step 90 cb_64k "${b64[@]}" --skip-physics --trace /tmp/c64 --json "$OUT/cb_64k.json"
     step 100 cb_16k "${b16[@]}" --trace /tmp/c16 --json "$OUT/cb_16k.json"
+    ;;
+  idle)
+    # Where the device waits (session 26, not yet run): the default at 16 384 with command
+    # buffers on and physics in the same run, both traced (idle gaps keyed by the events on
+    # either side, the graphs' kernel cover), the controlled trace kept gzipped for offline
+    # reading; then float64 (the Gram-Schmidt kernel's in-kernel projection, 7ec54a3 and
+    # cdfdff0, has not run in float64 on a GPU).
+    b16=(python3 scripts/bench_gpu.py --batches 16384 --steps 100 --repeats 2)
+    step 150 idle_16k "${b16[@]}" --trace /tmp/i16 --json "$OUT/idle_16k.json"
+    f=$(ls -t $(find /tmp/i16/b16384 -name "*.xplane.pb") | head -1)
+    [ -n "$f" ] && gzip -c "$f" > "$OUT/idle_16k_ctrl.xplane.pb.gz"
+    step 90 x64_16k "${b16[@]}" --skip-physics --x64 --json "$OUT/x64_16k.json"
     ;;
   qp)
     step 270 bench_qp_admm python3 scripts/bench_qp.py --device gpu --dtype float32 --skip-sweep \
