@@ -217,19 +217,19 @@ def short_scope(key: str) -> str:
 
 
 def command_buffer_cover(evs: list) -> tuple[float, float]:
-    """``(span, inner)`` of one GPU's events: the summed duration of its ``command_buffer*``
-    events (CUDA graphs) and of the kernels that lie within one's interval. ``inner > span``
-    means the graphs ran kernels concurrently (a graph keeps the HLO's dependency DAG, not its
-    order)."""
-    cbs = sorted((e[0], e[1]) for e in evs if e[2].startswith("command_buffer"))
+    """``(span, inner)`` of one GPU's events ``(start_ns, end_ns, key)`` (as for
+    :func:`idle_gaps`): the summed duration of its ``command_buffer*`` events (CUDA graphs)
+    and of the kernels that lie within one's interval. ``inner > span`` means the graphs ran
+    kernels concurrently (a graph keeps the HLO's dependency DAG, not its order)."""
+    cbs = sorted((a, b) for a, b, key in evs if key.startswith("command_buffer"))
     starts = [c[0] for c in cbs]
     inner = 0.0
-    for a, b, op, dur in evs:
-        if op.startswith("command_buffer"):
+    for a, b, key in evs:
+        if key.startswith("command_buffer"):
             continue
         i = int(np.searchsorted(starts, a, side="right")) - 1
         if i >= 0 and cbs[i][0] <= a and b <= cbs[i][1]:
-            inner += dur
+            inner += b - a
     return float(sum(b - a for a, b in cbs)), inner
 
 
@@ -328,21 +328,21 @@ def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
                     op = LIBRARY
                 if op is not None:
                     evs.append([ev.start_ns, ev.end_ns, op, ev.duration_ns])
-            if gpu:
-                keyed += [(e[0], e[1], e[2] if e[2].startswith("command_buffer") else
-                           short_scope(scope_key(scopes.get(e[2]), depth))) for e in evs]
             line_busy = self_times(evs, nested_only_in_command_buffers=bool(gpu))
             plane_ivs += [(e[0], e[1]) for e in evs]
             busy += 0.0 if gpu else line_busy  # CPU: per thread, summed
-            for _, _, op, t_self in evs:
+            for a0, b0, op, t_self in evs:
                 key = op if op == LIBRARY else scope_key(scopes.get(op), depth)
+                if gpu:  # a graph by its name (it carries no scope of its own)
+                    keyed.append((a0, b0, op if op.startswith("command_buffer")
+                                  else short_scope(key)))
                 if op not in scopes and op != LIBRARY:
                     unmatched[op] = unmatched.get(op, 0) + t_self
                 t, n = by.get(key, (0.0, 0))
                 by[key] = (t + t_self, n + 1)
         busy += interval_union(plane_ivs) if gpu else 0.0  # GPU: per device, over its streams
         if gpu:  # over the plane's lines: a graph's kernels may run on other streams
-            span, inner = command_buffer_cover([[a, b, k, b - a] for a, b, k in keyed])
+            span, inner = command_buffer_cover(keyed)
             cb_span, cb_inner = cb_span + span, cb_inner + inner
             gaps.append(idle_gaps(keyed))
     n_env_steps = batch * steps

@@ -166,7 +166,7 @@ case "$PHASE" in
     # cdfdff0, has not run in float64 on a GPU).
     b16=(python3 scripts/bench_gpu.py --batches 16384 --steps 100 --repeats 2)
     step 150 idle_16k "${b16[@]}" --trace /tmp/i16 --json "$OUT/idle_16k.json"
-    f=$(ls -t $(find /tmp/i16/b16384 -name "*.xplane.pb") | head -1)
+    f=$(find /tmp/i16/b16384 -name "*.xplane.pb" 2>/dev/null | head -1)
     [ -n "$f" ] && gzip -c "$f" > "$OUT/idle_16k_ctrl.xplane.pb.gz"
     step 90 x64_16k "${b16[@]}" --skip-physics --x64 --json "$OUT/x64_16k.json"
     ;;

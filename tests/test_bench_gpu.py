@@ -151,8 +151,8 @@ def test_idle_gaps_keys_each_gap_by_its_two_ends():
 
 
 def test_command_buffer_cover_counts_the_kernels_inside_graphs():
-    evs = [[0, 10, "command_buffer_1", 10], [1, 8, "fusion.1", 7], [2, 9, "fusion.2", 7],
-           [20, 25, "fusion.3", 5]]
+    evs = [(0, 10, "command_buffer_1"), (1, 8, "fusion.1"), (2, 9, "fusion.2"),
+           (20, 25, "fusion.3")]
     assert bench_gpu.command_buffer_cover(evs) == (10.0, 14.0)  # 14 > 10: concurrent inside
-    assert bench_gpu.command_buffer_cover([[0, 5, "fusion.1", 5]]) == (0.0, 0.0)
+    assert bench_gpu.command_buffer_cover([(0, 5, "fusion.1")]) == (0.0, 0.0)
     assert bench_gpu.short_scope("hqp.controller/hqp.cascade/hqp.level1/hqp.qp") == "level1/qp"
