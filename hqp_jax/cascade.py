@@ -16,8 +16,9 @@ Formulations (same tasks, same bounds, same physical objective):
 * ``"rhqp"`` — decision ``τ*`` (n) with ``q̈ = M⁻¹ τ*`` and ``τ = τ* + h`` (eqs. 13, 20). The
   torque box is on the *applied* torque, ``τ̲ − h ≤ τ* ≤ τ̄ − h``; the q̈ box is a general row
   block ``q̲̈ ≤ M⁻¹ τ* ≤ q̈̄`` (not a box on τ*, which the paper glosses over).
-* ``"hqp"`` — decision ``(q̈, τ)`` (2n) with the dynamics ``M q̈ − τ = −h`` (eq. 1) held as n
-  equality rows of every QP.
+* ``"hqp"`` — decision ``(q̈, τ)`` (2n) with the dynamics ``M q̈ − τ = −h`` (eq. 1) as n
+  equality rows of level 1; the lower levels hold them through level 1's null space, like
+  every achieved task value (see :func:`_hierarchy`).
 * ``"osf"`` — Khatib's operational-space formulation: recursive dynamically consistent
   null-space projection in closed form, no inequalities. Timing and accuracy baseline.
 
@@ -35,8 +36,10 @@ How the levels are solved (this is where we go beyond the paper; ``../shared/DES
   rows it adds (:func:`hqp_jax.nullspace.extend_null_basis`). The higher levels' achieved
   task values then hold by construction, to round-off, and lower levels do not face the
   degenerate feasible sets that pinned equality rows + active bounds create.
-* Each reduced QP is solved by the fixed-iteration ADMM of :mod:`hqp_jax.qp` (with polish),
-  warm-started from the previous control step's level solution.
+* Each reduced QP is solved by a fixed-iteration solver: by default the interior point of
+  :mod:`hqp_jax.ipm` started at the higher level's solution (z = 0), behind a fast path that
+  first tries the previous control step's active set (exact KKT solve + certificate); or the
+  ADMM of :mod:`hqp_jax.qp` (with polish), warm-started from the previous step's solution.
 
 Both ``hqp`` and ``rhqp`` use exactly this machinery; what differs is exactly what the paper
 changes — q̈ as variables and the dynamics as equality rows (hqp) versus neither (rhqp).
@@ -70,6 +73,14 @@ QP_NOT_SOLVED = 2  # some level's QP did not reach tolerance (see per-level stat
 CLIPPED = 4  # the safety clip changed τ by more than clip_tol
 INFEASIBLE = 8  # some level's QP reported primal infeasibility, or q̲̈ > q̈̄ (contradictory)
 INVALID_MODEL = 16  # M is not symmetric positive definite (Cholesky failed): fallback torque
+INVALID_WEIGHT = 32  # a regularization weight is not > 0 (the last QP is not convex): fallback
+# A cascade solve whose own torque came out non-finite from accepted input (never seen; a guard)
+# returns the fallback torque with QP_NOT_SOLVED.
+
+# An absent limit (``τ̲ = −inf``, ``τ̄ = +inf``, the same for q̈ and the slacks) enters the QPs
+# as ``∓OPEN_BOUND``: past the solvers' "no bound" threshold (qp.INF_BOUND = 1e20) even after
+# the shift by h or b_k, and finite in float32 too.
+OPEN_BOUND = 1e30
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,7 +100,7 @@ class CascadeConfig:
             energy ``½ q̈ᵀ M q̈ = ½ τ*ᵀ M⁻¹ τ*`` weighted by the scalar ``reg_weight[0]``
             (OSF's metric: with it, rhqp equals osf when no inequality is active).
         qp: solver of the task levels: ``ipm.IPMSettings`` (default; fixed-iteration
-            interior point, ~1e-10 in 25 Newton steps whatever the conditioning) or
+            interior point, 50 fixed Newton steps, ~1e-10 whatever the conditioning) or
             ``qp.ADMMSettings`` (fixed-iteration ADMM + polish; cheaper iterations, accurate
             when warm-started close to the solution, e.g. in a 1 kHz loop).
         reg_qp: settings of the regularization QP (default: ``qp``).
@@ -250,6 +261,9 @@ class CascadeConfig:
 class Bounds(NamedTuple):
     """Traced limits of one control step (new values never recompile).
 
+    ``−inf`` in a lower and ``+inf`` in an upper limit mean "no limit" (the solvers see
+    ``∓OPEN_BOUND``); NaN anywhere, or an infinity of the other sign, is non-finite input.
+
     Attributes:
         tau_min, tau_max: (nv,) applied-torque limits [N m | N].
         qdd_min, qdd_max: (nv,) joint-acceleration limits [rad/s² | m/s²] (used when
@@ -273,7 +287,7 @@ class LevelInfo(NamedTuple):
     """What one level's QP did (task levels; the regularization has ``slack`` of size 0)."""
 
     slack: jax.Array  # (m_k,) w_k = b_k − A_k q̈ at the final torque
-    prim_res: jax.Array  # () ADMM primal residual of the reduced QP
+    prim_res: jax.Array  # () primal residual of the reduced QP (OSQP's definition, unscaled)
     dual_res: jax.Array  # () dual residual
     status: jax.Array  # () int32, hqp_jax.qp status code
     n_active: jax.Array  # () int32, bound rows active (|y| > freeze threshold) at this level
@@ -285,7 +299,8 @@ class CascadeInfo(NamedTuple):
     """Diagnostics of one cascade solve."""
 
     levels: tuple  # K task levels then the regularization QP, each a LevelInfo
-    qdd: jax.Array  # (nv,) joint acceleration the torque produces, M⁻¹(τ − h)
+    qdd: jax.Array  # (nv,) joint acceleration M⁻¹(τ − h) of the returned τ (τ − h when M
+    # was rejected: then M is replaced by the identity)
     clip: jax.Array  # () max |τ_returned − τ_cascade| of the safety clip [N m]
     status: jax.Array  # () int32 status bits (OK, NON_FINITE_INPUT, ...)
 
@@ -611,6 +626,22 @@ def _finite(tree) -> jax.Array:
     return jnp.all(jnp.isfinite(jnp.concatenate([jnp.ravel(x).astype(dtype) for x in leaves])))
 
 
+def open_bounds(bounds: Bounds) -> Bounds:
+    """``bounds`` with every absent limit (``−inf`` below, ``+inf`` above) as ``∓OPEN_BOUND``;
+    NaN and the other infinities are kept (non-finite input)."""
+    def lo(x):
+        return jnp.where(x == -jnp.inf, -OPEN_BOUND, x)
+
+    def hi(x):
+        return jnp.where(x == jnp.inf, OPEN_BOUND, x)
+
+    return bounds._replace(
+        tau_min=lo(bounds.tau_min), tau_max=hi(bounds.tau_max),
+        qdd_min=lo(bounds.qdd_min), qdd_max=hi(bounds.qdd_max),
+        slack_min=tuple(lo(x) for x in bounds.slack_min),
+        slack_max=tuple(hi(x) for x in bounds.slack_max))
+
+
 def _sanitize(tree):
     return jax.tree.map(lambda x: jnp.where(jnp.isfinite(x), x, 0.0), tree)
 
@@ -671,8 +702,17 @@ def solve(
     nv = terms.M.shape[0]
     if state is None:
         state = init_state(config, nv, [r.A.shape[0] for r in levels])
+    user_bounds = bounds  # the fallback torque clips to these (±inf: no limit)
+    bounds = open_bounds(bounds)
     finite = _finite((terms, levels, bounds))
     ordered = jnp.all(bounds.tau_min <= bounds.tau_max)
+    # The regularization must be strictly convex: W > 0 ("torque"), its scale > 0 ("accel").
+    if config.formulation == "osf":
+        weighted = jnp.asarray(True)
+    elif config.regularization == "accel":
+        weighted = bounds.reg_weight[0] > 0
+    else:
+        weighted = jnp.all(bounds.reg_weight > 0)
     # q̲̈ > q̈̄ makes every level infeasible however small the gap, but a gap under the solvers'
     # tolerances (~1e-8 relative) can pass as feasible (scripts/fuzz.py: 8.6e-8 rad/s² at
     # |q̈| ≈ 22 was reported OK), so it is checked here too. Unlike τ̲ > τ̄ it is not rejected:
@@ -690,7 +730,7 @@ def solve(
     # and the returned q̈ all reuse it.
     L = jnp.linalg.cholesky(safe_terms.M)
     pd = jnp.all(jnp.isfinite(L))
-    ok = finite & ordered & pd
+    ok = finite & ordered & pd & (weighted | ~finite)
     # A rejected M may be singular: keep the solve well defined, the result is discarded.
     eye = jnp.eye(nv, dtype=terms.M.dtype)
     M = jnp.where(ok, safe_terms.M, eye)
@@ -704,21 +744,25 @@ def solve(
         tau_c, info_levels, new_state = _hierarchy(
             config, safe_terms, safe_levels, safe_bounds, state, L, Minv
         )
-    fallback = fallback_torque(config, terms, bounds)
+    fallback = fallback_torque(config, terms, user_bounds)
     lo = jnp.minimum(safe_bounds.tau_min, safe_bounds.tau_max)
     tau_clip = jnp.clip(tau_c, lo, safe_bounds.tau_max)
-    clip = jnp.max(jnp.abs(tau_clip - tau_c))
-    tau = jnp.where(ok, tau_clip, fallback)
+    # A non-finite torque from accepted input is a solver failure: the fallback, QP_NOT_SOLVED.
+    solved = jnp.all(jnp.isfinite(tau_c))
+    clip = jnp.where(solved, jnp.max(jnp.abs(tau_clip - tau_c)), 0.0)
+    tau = jnp.where(ok & solved, tau_clip, fallback)
     qdd = jax.scipy.linalg.cho_solve((L, True), tau - safe_terms.h)
     status = jnp.where(clip > config.clip_tol, CLIPPED, OK)
     for li in info_levels:
         status |= jnp.where(li.status == qpsolve.SOLVED, OK, QP_NOT_SOLVED)
         status |= jnp.where(li.status == qpsolve.PRIMAL_INFEASIBLE, INFEASIBLE, OK)
     status |= jnp.where(qdd_ordered, OK, INFEASIBLE)
+    status |= jnp.where(solved, OK, QP_NOT_SOLVED)
     # When the fallback torque is returned, the bits of the discarded solve do not apply:
     # report why the input was rejected instead.
     rejected = (jnp.where(finite, OK, NON_FINITE_INPUT) | jnp.where(ordered, OK, INFEASIBLE)
-                | jnp.where(pd | ~finite, OK, INVALID_MODEL))
+                | jnp.where(pd | ~finite, OK, INVALID_MODEL)
+                | jnp.where(weighted | ~finite, OK, INVALID_WEIGHT))
     status = jnp.where(ok, status, rejected)
     # Slack of every task level at the returned torque: w_k = b_k − A_k q̈.
     info_levels = tuple(
@@ -727,7 +771,7 @@ def solve(
     )
     # Bad input must not poison the warm start of the next step; an infeasible level's
     # diverging multipliers (→ inf) must not either.
-    new_state = jax.tree.map(lambda a, b: jnp.where(ok, a, b), _sanitize(new_state),
+    new_state = jax.tree.map(lambda a, b: jnp.where(ok & solved, a, b), _sanitize(new_state),
                              _sanitize(state))
     info = CascadeInfo(levels=info_levels, qdd=qdd, clip=clip, status=status.astype(jnp.int32))
     return tau, info, new_state

@@ -24,7 +24,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from hqp_jax import cascade, precision, tasks
-from hqp_jax import qp as qpmod
 from hqp_jax.dynamics import Terms
 from hqp_jax.robot import Robot
 
@@ -49,6 +48,20 @@ class Params(NamedTuple):
     bounds: cascade.Bounds
 
 
+def _check_gain(name: str, value, positive: bool = False, allow_inf: bool = False) -> None:
+    """Raise ``ValueError`` unless the concrete ``value`` is >= 0 (> 0 if ``positive``) and
+    finite (or +inf if ``allow_inf``) everywhere; a traced value is not checked."""
+    try:
+        a = np.asarray(value, dtype=float)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return
+    finite = np.isfinite(a) | ((a == np.inf) if allow_inf else False)
+    sign = a > 0 if positive else a >= 0
+    if not np.all(finite & sign):
+        what = ("> 0" if positive else ">= 0") + (" (or inf)" if allow_inf else "")
+        raise ValueError(f"{name} must be finite and {what}, got {value!r}")
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Controller:
     """Strict-priority torque controller for one robot.
@@ -65,6 +78,9 @@ class Controller:
     config: cascade.CascadeConfig = cascade.CascadeConfig()
 
     def __post_init__(self):
+        if not isinstance(self.robot, Robot):
+            raise TypeError(f"robot must be a hqp_jax.robot.Robot (robot.load(...)), got "
+                            f"{type(self.robot).__name__}")
         levels = tuple(tuple(lv) if isinstance(lv, Sequence) else (lv,) for lv in self.levels)
         if not levels or any(not lv for lv in levels):
             raise ValueError("levels must be a non-empty sequence of non-empty task tuples")
@@ -101,12 +117,12 @@ class Controller:
         return cascade.init_state(self.config, self.robot.nv, self.task_dims)
 
     def default_bounds(self, qdd_max: float = DEFAULT_QDD_MAX) -> cascade.Bounds:
-        """The robot's torque limits, ``±qdd_max`` acceleration limits, unit weights."""
+        """The robot's torque limits, ``±qdd_max`` acceleration limits [rad/s² | m/s²] (> 0;
+        ``inf``: none), unit weights, unbounded slacks."""
+        _check_gain("qdd_max", qdd_max, positive=True, allow_inf=True)
         nv = self.robot.nv
-        # Unbounded slack: ±1e30, beyond the solvers' "no bound" threshold (qp.INF_BOUND =
-        # 1e20) even after the shift by b_k; ±inf would be rejected as non-finite input.
         slack = tuple(
-            jnp.full(m, 1e10 * qpmod.INF_BOUND) if self.config.slack_bounded(k) else jnp.zeros(0)
+            jnp.full(m, cascade.OPEN_BOUND) if self.config.slack_bounded(k) else jnp.zeros(0)
             for k, m in enumerate(self.task_dims)
         )
         return cascade.Bounds(
@@ -128,7 +144,11 @@ class Controller:
         kvj: float = PAPER_KVJ,
     ) -> Params:
         """Regulation params: frames hold their current pose, joints hold their current
-        position (pure damping when ``kpj = 0``), the paper's gains, the robot's limits."""
+        position (pure damping when ``kpj = 0``), the paper's gains, the robot's limits.
+
+        Gains are finite and >= 0 (checked when they are concrete; traced gains pass)."""
+        for name, v in (("kp", kp), ("kv", kv), ("kpj", kpj), ("kvj", kvj)):
+            _check_gain(name, v)
         targets, gains = [], []
         for lv in self.levels:
             tl, gl = [], []
@@ -144,6 +164,78 @@ class Controller:
             targets.append(tuple(tl))
             gains.append(tuple(gl))
         return Params(targets=tuple(targets), gains=tuple(gains), bounds=self.default_bounds())
+
+    def check_inputs(self, params: Params, state: cascade.CascadeState | None = None) -> None:
+        """Raise ``ValueError`` if ``params`` (or ``state``) do not fit this controller's
+        levels: per level one target and one gains record per task, of the task's type and
+        shapes (gains scalar or per row), (nv,) bounds, per-level slack limits where bounded,
+        and a warm start shaped like :meth:`init_state`'s. Static shapes only: works traced."""
+        nv = self.robot.nv
+        if not isinstance(params, Params):
+            raise ValueError(f"params must be a controller.Params, got {type(params).__name__}")
+
+        def shape(x):
+            return tuple(np.shape(x))
+
+        def need(where, x, want):
+            if shape(x) != want:
+                raise ValueError(f"{where}: shape {shape(x)}, expected {want}")
+
+        K = len(self.levels)
+        for name in ("targets", "gains"):
+            got = getattr(params, name)
+            if not isinstance(got, tuple | list) or len(got) != K or any(
+                    not isinstance(g, tuple | list) or len(g) != len(lv)
+                    for g, lv in zip(got, self.levels, strict=False)):
+                counts = [len(lv) for lv in self.levels]
+                raise ValueError(f"params.{name} must hold, per level, one entry per task "
+                                 f"({counts} tasks); got {jax.tree.structure(got)}")
+        for k, (lv, tl, gl) in enumerate(zip(self.levels, params.targets, params.gains,
+                                             strict=True)):
+            for j, (t, tg, g) in enumerate(zip(lv, tl, gl, strict=True)):
+                at = f"level {k + 1}, task {j + 1}" + (f" ({t.name})" if t.name else "")
+                if isinstance(t, tasks.FrameTask):
+                    if not isinstance(tg, tasks.FrameTarget):
+                        raise ValueError(f"{at}: a FrameTask needs a FrameTarget, got "
+                                         f"{type(tg).__name__}")
+                    for f, want in (("pos", (3,)), ("rot", (3, 3)), ("vel", (6,)),
+                                    ("acc", (6,))):
+                        need(f"{at}: target.{f}", getattr(tg, f), want)
+                else:
+                    if not isinstance(tg, tasks.JointTarget):
+                        raise ValueError(f"{at}: a JointTask needs a JointTarget, got "
+                                         f"{type(tg).__name__}")
+                    for f in ("q", "qd", "qdd"):
+                        need(f"{at}: target.{f}", getattr(tg, f), (t.m,))
+                if not isinstance(g, tasks.Gains):
+                    raise ValueError(f"{at}: gains must be tasks.Gains, got {type(g).__name__}")
+                for f in ("kp", "kv"):
+                    if shape(getattr(g, f)) not in ((), (t.m,)):
+                        raise ValueError(f"{at}: gains.{f} shape {shape(getattr(g, f))}, "
+                                         f"expected () or ({t.m},)")
+        b = params.bounds
+        if not isinstance(b, cascade.Bounds):
+            raise ValueError(f"params.bounds must be a cascade.Bounds, got {type(b).__name__}")
+        for f in ("tau_min", "tau_max", "qdd_min", "qdd_max", "reg_weight"):
+            need(f"bounds.{f}", getattr(b, f), (nv,))
+        if any(self.config.slack_bounded(k) for k in range(K)):
+            for f in ("slack_min", "slack_max"):
+                v = getattr(b, f)
+                if len(v) != K:
+                    raise ValueError(f"bounds.{f}: {len(v)} entries, expected one per level "
+                                     f"({K}; see default_bounds)")
+                for k, m in enumerate(self.task_dims):
+                    if self.config.slack_bounded(k):
+                        need(f"bounds.{f}[{k}] (level {k + 1})", v[k], (m,))
+        if state is not None:
+            ref = self.init_state()
+            if jax.tree.structure(state) != jax.tree.structure(ref) or any(
+                    shape(a) != shape(r) for a, r in zip(jax.tree.leaves(state),
+                                                         jax.tree.leaves(ref), strict=True)):
+                raise ValueError(
+                    "state does not fit this controller (from another controller or config?): "
+                    f"got shapes {jax.tree.map(shape, state)}, expected "
+                    f"{jax.tree.map(shape, ref)}; use init_state()")
 
     @precision.highest
     def rows(self, terms: Terms, params: Params) -> list[tasks.TaskRows]:
@@ -162,7 +254,11 @@ class Controller:
     def control(
         self, terms: Terms, params: Params, state: cascade.CascadeState | None = None
     ) -> tuple[jax.Array, cascade.CascadeInfo, cascade.CascadeState]:
-        """One control step: ``(τ, info, new_state)``; see :func:`hqp_jax.cascade.solve`."""
+        """One control step: ``(τ, info, new_state)``; see :func:`hqp_jax.cascade.solve`.
+
+        Shapes of ``params`` and ``state`` are checked against the levels when traced (a
+        clear ``ValueError`` instead of a broadcasting error deep inside the cascade)."""
+        self.check_inputs(params, state)
         with jax.named_scope("hqp.rows"):
             rows = self.rows(terms, params)
         with jax.named_scope("hqp.cascade"):

@@ -33,8 +33,9 @@ Invariants per solve (:func:`check_solve`; tolerances below):
 
 * ``torque_finite``; ``torque_in_box``: τ inside the finite parts of [τ̲, τ̄] to
   :data:`BOUND_TOL` (for τ̲_i > τ̄_i: between the two numbers);
-* ``status_bits``: an int of the five documented bits; ``nonfinite_flagged`` /
-  ``clean_not_flagged``: NON_FINITE_INPUT set iff some term or param is non-finite;
+* ``status_bits``: an int of the six documented bits; ``nonfinite_flagged`` /
+  ``clean_not_flagged``: NON_FINITE_INPUT set iff some term or param is non-finite (an
+  absent limit, −inf below or +inf above, is not: it means "no limit");
   ``rejected_status``: a rejected input (non-finite, or τ̲ > τ̄) reports exactly why
   (NON_FINITE_INPUT | INFEASIBLE-if-unordered); ``fallback_torque``: then τ is the documented
   fallback ``clip(h − k q̇)`` (to :data:`FALLBACK_TOL`) and ``state_kept``: the returned warm
@@ -110,7 +111,7 @@ ROLLOUT_STEPS = 8
 
 BIT_NAMES = ((cascade.NON_FINITE_INPUT, "NON_FINITE_INPUT"), (cascade.QP_NOT_SOLVED,
              "QP_NOT_SOLVED"), (cascade.CLIPPED, "CLIPPED"), (cascade.INFEASIBLE, "INFEASIBLE"),
-             (cascade.INVALID_MODEL, "INVALID_MODEL"))
+             (cascade.INVALID_MODEL, "INVALID_MODEL"), (cascade.INVALID_WEIGHT, "INVALID_WEIGHT"))
 
 
 def status_name(s: int) -> str:
@@ -220,6 +221,23 @@ def all_finite(tree) -> bool:
     return all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree.leaves(tree))
 
 
+def input_finite(terms, params) -> bool:
+    """Whether the cascade sees finite input: every entry finite, except an absent limit
+    (``−inf`` lower, ``+inf`` upper bound), which means "no limit" (:func:`cascade.open_bounds`)."""
+    bd = params.bounds
+
+    def lo(x):
+        return np.where(np.asarray(x) == -np.inf, 0.0, x)
+
+    def hi(x):
+        return np.where(np.asarray(x) == np.inf, 0.0, x)
+
+    opened = bd._replace(tau_min=lo(bd.tau_min), tau_max=hi(bd.tau_max), qdd_min=lo(bd.qdd_min),
+                         qdd_max=hi(bd.qdd_max), slack_min=tuple(map(lo, bd.slack_min)),
+                         slack_max=tuple(map(hi, bd.slack_max)))
+    return all_finite((terms, params._replace(bounds=opened)))
+
+
 def positive_definite(M) -> bool:
     """Whether the cascade accepts M: the Cholesky factor of its symmetric part exists (what
     ``jnp.linalg.cholesky`` computes) and is finite; non-finite M counts as accepted here (it
@@ -233,17 +251,23 @@ def positive_definite(M) -> bool:
         return False
 
 
-def expected_rejection(terms, params) -> int | None:
-    """The status a rejected input must report (None when the input is accepted)."""
-    finite = all_finite((terms, params))
+def expected_rejection(terms, params, config: cascade.CascadeConfig | None = None
+                       ) -> int | None:
+    """The status a rejected input must report (None when the input is accepted); without
+    ``config`` the regularization weights are not checked."""
+    finite = input_finite(terms, params)
     b = params.bounds
     with np.errstate(invalid="ignore"):
         ordered = bool(np.all(np.asarray(b.tau_min) <= np.asarray(b.tau_max)))
     pd = positive_definite(terms.M)
-    if finite and ordered and pd:
+    w = np.asarray(b.reg_weight)
+    weighted = (config is None or config.formulation == "osf"
+                or bool(np.all((w[:1] if config.regularization == "accel" else w) > 0)))
+    if finite and ordered and pd and weighted:
         return None
     return ((0 if finite else cascade.NON_FINITE_INPUT) | (0 if ordered else cascade.INFEASIBLE)
-            | (0 if pd else cascade.INVALID_MODEL))
+            | (0 if pd else cascade.INVALID_MODEL)
+            | (0 if weighted or not finite else cascade.INVALID_WEIGHT))
 
 
 def fallback_np(config: cascade.CascadeConfig, terms, bounds) -> np.ndarray:
@@ -389,6 +413,15 @@ def _leaves_with_names(tree):
     return [jax.tree_util.keystr(k) for k, _ in flat], [v for _, v in flat], treedef
 
 
+def _bound_side(name: str) -> int:
+    """−1 for a lower-bound leaf of ``Bounds`` (by its key path), +1 for an upper one, else 0."""
+    if any(f in name for f in (".tau_min", ".qdd_min", ".slack_min")):
+        return -1
+    if any(f in name for f in (".tau_max", ".qdd_max", ".slack_max")):
+        return 1
+    return 0
+
+
 def inject(rng, robot, terms, params, n: int, params_only: bool = False):
     """Put ``n`` non-finite values (NaN / ±inf) into random entries of (terms, params) — or
     into q / q̇ before C MuJoCo computes the terms; returns (terms, params, description).
@@ -411,6 +444,10 @@ def inject(rng, robot, terms, params, n: int, params_only: bool = False):
         i = cand[int(rng.integers(len(cand)))]
         a = np.array(leaves[i], np.float64)
         k = int(rng.integers(a.size))
+        # An infinity on the open side of a bound (−inf below, +inf above) means "no limit"
+        # and is accepted; here the other sign, which is non-finite input.
+        if np.isinf(val) and _bound_side(names[i]) != 0:
+            val = float(-_bound_side(names[i]) * np.inf)
         a.reshape(-1)[k] = val
         leaves[i] = a
         terms, params = jax.tree.unflatten(treedef, leaves)
@@ -568,7 +605,7 @@ def check_solve(ctrl, terms, params, state_in, out: StepOut, res: Outcome, kind:
     b = params.bounds
     res.solves += 1
     s = int(np.asarray(out.info.status))
-    if not (np.asarray(out.info.status).shape == () and 0 <= s < 32):
+    if not (np.asarray(out.info.status).shape == () and 0 <= s < 64):
         res.fail("status_bits", s)
     tau = np.asarray(out.tau)
     if tau.shape != (ctrl.robot.nv,) or not np.all(np.isfinite(tau)):
@@ -578,8 +615,8 @@ def check_solve(ctrl, terms, params, state_in, out: StepOut, res: Outcome, kind:
         res.stat("max_torque_excess", ex)
         if ex > BOUND_TOL:
             res.fail("torque_in_box", f"excess {ex:.3e}")
-    rej = expected_rejection(terms, params)
-    finite = all_finite((terms, params))
+    rej = expected_rejection(terms, params, cfg)
+    finite = input_finite(terms, params)
     nf_bit = bool(s & cascade.NON_FINITE_INPUT)
     if not finite and not nf_bit:
         res.fail("nonfinite_flagged", status_name(s))
@@ -809,8 +846,8 @@ class Runner:
     def _check_rt(self, ctrl, rt, tau, x, params, res: Outcome, expect_reject: bool) -> int:
         res.solves += 1
         s = int(rt.info.status)
-        finite = bool(np.all(np.isfinite(x))) and all_finite(params)
-        if not (0 <= s < 32):
+        finite = bool(np.all(np.isfinite(x))) and input_finite((), params)
+        if not (0 <= s < 64):
             res.fail("status_bits", s)
         if not np.all(np.isfinite(tau)):
             res.fail("torque_finite", np.asarray(tau).tolist())

@@ -133,6 +133,13 @@ def load(
     lo, hi = _actuator_limits(model, act_dof, gear)
     lo = _override(lo, tau_min, "tau_min", model.nv)
     hi = _override(hi, tau_max, "tau_max", model.nv)
+    for name, v, absent in (("tau_min", lo, -np.inf), ("tau_max", hi, np.inf)):
+        bad = np.flatnonzero(~(np.isfinite(v) | (v == absent)))
+        if bad.size:
+            raise ValueError(
+                f"{name} must be finite or {absent} (no limit); got {v[bad]} at dofs "
+                f"{[dof_names[i] for i in bad]}"
+            )
     bad = np.flatnonzero(lo > hi)
     if bad.size:
         raise ValueError(

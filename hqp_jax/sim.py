@@ -62,7 +62,7 @@ TRACE_NAMES = (
     "ee_rot_des",  # (T, nf, 3, 3)
     "ee_err",  # (T, nf) position error norm [m]
     "status",  # (T,) int32 cascade status bits
-    "prim_res",  # (T, K + 1) ADMM primal residual per QP
+    "prim_res",  # (T, K + 1) primal residual per QP
     "slack_norm",  # (T, K) ‖w_k‖ per task level
     "fast",  # (T, K + 1) bool per QP: the warm active set was certified (no interior point)
     "n_free",  # (T, K + 1) int32 per QP: dimension of the null space it optimized over
@@ -85,7 +85,7 @@ class Metrics(NamedTuple):
         max_err: (nf,) max over steps of the same [mm].
         sat_frac: () fraction of (step, joint) entries with the torque at a limit
             (``τ ≥ 0.999 τ̄`` or ``τ ≤ 0.999 τ̲`` for the usual τ̲ < 0 < τ̄).
-        max_prim_res: () max over steps and QPs of the ADMM primal residual.
+        max_prim_res: () max over steps and QPs of the QP primal residual.
         n_not_solved: () int32, steps whose status has the ``QP_NOT_SOLVED`` bit.
         n_nonfinite_input: () int32, steps whose status has the ``NON_FINITE_INPUT`` bit
             (the cascade returned its fallback torque).

@@ -19,7 +19,7 @@ class Trace(NamedTuple):
         ee_pos: (T, nf, 3) task-frame positions [m]; ee_rot: (T, nf, 3, 3) orientations.
         ee_pos_des: (T, nf, 3) desired positions; ee_rot_des: (T, nf, 3, 3).
         slack_norm: (T, K) ‖w_k‖ per task level.
-        prim_res: (T, K + 1) ADMM primal residual per QP (task levels + regularization).
+        prim_res: (T, K + 1) primal residual per QP (task levels + regularization).
         status: (T,) int cascade status bits.
         frame_names: names of the nf frames; dof_names: names of the nv dofs.
     """

@@ -19,6 +19,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from hqp_jax.math import so3_exp, so3_left_jacobian, so3_log, vee
@@ -76,7 +77,8 @@ def cubic_spline(
       The spline.
 
     Raises:
-      ValueError: on inconsistent shapes or ``K < 2``.
+      ValueError: on inconsistent shapes, ``K < 2``, or concrete knots that are not finite and
+        strictly increasing (traced knots are not checked).
     """
     t = jnp.asarray(t_knots)
     y = jnp.asarray(points)
@@ -85,6 +87,9 @@ def cubic_spline(
     K, d = y.shape
     if K < 2:
         raise ValueError(f"need at least 2 knots, got {K}")
+    tc = _concrete(t)
+    if tc is not None and not (np.all(np.isfinite(tc)) and np.all(np.diff(tc) > 0)):
+        raise ValueError(f"t_knots must be finite and strictly increasing, got {tc}")
     dtype = jnp.result_type(t, y)
     t, y = t.astype(dtype), y.astype(dtype)
     v0 = jnp.zeros((d,), dtype) if v0 is None else jnp.broadcast_to(jnp.asarray(v0, dtype), (d,))
@@ -105,6 +110,14 @@ def cubic_spline(
     c2 = 0.5 * m[:-1]
     c3 = (m[1:] - m[:-1]) / (6.0 * h[:, None])
     return CubicSpline(t=t, coeffs=jnp.stack([c0, c1, c2, c3], axis=1))
+
+
+def _concrete(x) -> np.ndarray | None:
+    """``x`` as a float numpy array, or ``None`` when it is traced."""
+    try:
+        return np.asarray(x, dtype=float)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
 
 
 def evaluate(spline: CubicSpline, t: Array) -> tuple[Array, Array, Array]:
@@ -145,15 +158,23 @@ def min_jerk(x0: Array, x1: Array, duration: Array, t: Array) -> tuple[Array, Ar
     Args:
       x0: ``(...)`` start value.
       x1: ``(...)`` end value (same shape).
-      duration: ``T > 0`` [s].
+      duration: ``T > 0`` [s] (checked when concrete).
       t: scalar time since the start [s].
 
     Returns:
-      ``(x, xd, xdd)`` with the shape of ``x0``.
+      ``(x, xd, xdd)`` with the shape of ``x0``, in ``x0``'s float dtype (the default float
+      dtype when ``x0`` and ``x1`` are integers).
     """
     x0, x1 = jnp.asarray(x0), jnp.asarray(x1)
-    T = jnp.asarray(duration, x0.dtype)
-    s = jnp.clip(jnp.asarray(t, x0.dtype) / T, 0.0, 1.0)
+    dtype = jnp.result_type(x0, x1)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.result_type(float)
+    x0, x1 = x0.astype(dtype), x1.astype(dtype)
+    Tc = _concrete(duration)
+    if Tc is not None and not (np.all(np.isfinite(Tc)) and np.all(Tc > 0)):
+        raise ValueError(f"duration must be finite and > 0, got {duration!r}")
+    T = jnp.asarray(duration, dtype)
+    s = jnp.clip(jnp.asarray(t, dtype) / T, 0.0, 1.0)
     p = s**3 * (10.0 + s * (-15.0 + 6.0 * s))
     dp = s**2 * (30.0 + s * (-60.0 + 30.0 * s)) / T
     ddp = s * (60.0 + s * (-180.0 + 120.0 * s)) / (T * T)

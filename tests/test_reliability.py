@@ -85,7 +85,7 @@ def status_of(info) -> int:
     s = np.asarray(info.status)
     assert s.shape == () and np.issubdtype(s.dtype, np.integer), (s.shape, s.dtype)
     s = int(s)
-    assert 0 <= s < 32, s  # only the five documented bits
+    assert 0 <= s < 64, s  # only the six documented bits
     return s
 
 
@@ -250,7 +250,8 @@ def test_non_finite_input_fallback_and_no_poisoned_warm_start(formulation):
     """NaN, +inf or −inf anywhere in the inputs: finite τ within the finite parts of the limits,
     the NON_FINITE_INPUT bit set, and the returned warm start equals the one passed in
     (exactly), so the next clean step equals a clean step from that warm start (exactly: same
-    compiled function, same inputs) and reports OK."""
+    compiled function, same inputs) and reports OK. The exception is an absent limit (−inf
+    below, +inf above): "no limit", accepted without the bit (see the open-bounds tests)."""
     ctrl, t, p = _clean(formulation)
     f = step(formulation)
     _, _, warm = f(t, p, ctrl.init_state())  # a non-zero warm start
@@ -262,6 +263,10 @@ def test_non_finite_input_fallback_and_no_poisoned_warm_start(formulation):
             bt, bp = _poison(name, t, p, val)
             tau, info, state = f(bt, bp, warm)
             assert_safe_torque(tau, bp.bounds)
+            if (name, val) in (("tau_max", np.inf), ("tau_min", -np.inf), ("qdd_max", np.inf)):
+                if status_of(info) & cascade.NON_FINITE_INPUT:
+                    failures.append((name, val, "open limit flagged"))
+                continue
             if not status_of(info) & cascade.NON_FINITE_INPUT:
                 failures.append((name, val, "bit"))
             assert_finite_tree(state)
@@ -416,6 +421,11 @@ def test_robot_load_errors(tmp_path):
         robot.load(_xml(tmp_path, actuators='<motor joint="j" gear="0"/>'), frames="s")
     with pytest.raises(ValueError, match="'nope' is not a task frame"):
         ROBOT.frame("nope")
+    # NaN limits passed every check (NaN > x is false) and made every step a fallback.
+    with pytest.raises(ValueError, match=r"tau_min must be finite or -inf \(no limit\)"):
+        robot.load(tau_min=np.full(15, np.nan))
+    with pytest.raises(ValueError, match=r"tau_max must be finite or inf \(no limit\).*'lift'"):
+        robot.load(tau_max=np.r_[-np.inf, np.ones(14)])
 
 
 @pytest.mark.timeout(60)
@@ -433,6 +443,58 @@ def test_controller_construction_errors():
         controller.Controller(ROBOT, (lv1,), {"formulation": "rhqp"})
     with pytest.raises(ValueError, match="slack_bounds must have one entry per level"):
         controller.Controller(ROBOT, (lv1,), cascade.CascadeConfig(slack_bounds=(True, False)))
+
+
+@pytest.mark.timeout(60)
+def test_default_params_and_bounds_reject_bad_gains_and_limits():
+    ctrl, t, _ = _clean("rhqp")
+    for kw in (dict(kp=-1.0), dict(kv=np.nan), dict(kpj=np.inf), dict(kvj=-1e-3)):
+        (name,) = kw
+        with pytest.raises(ValueError, match=f"{name} must be finite and >= 0"):
+            ctrl.default_params(t, **kw)
+    for bad in (0.0, -1.0, np.nan):
+        with pytest.raises(ValueError, match=r"qdd_max must be finite and > 0 \(or inf\)"):
+            ctrl.default_bounds(qdd_max=bad)
+    assert np.all(np.isinf(np.asarray(ctrl.default_bounds(qdd_max=np.inf).qdd_max)))
+    # Traced gains are not checked (and not refused).
+    jax.jit(lambda kp: ctrl.default_params(t, kp=kp).gains[0][0].kp)(1.0)
+
+
+@pytest.mark.timeout(60)
+def test_params_and_state_are_checked_against_the_levels():
+    """Params or a warm start that do not fit the controller give a ValueError naming the
+    level, task and field at trace time (jax.eval_shape: nothing is compiled), not a
+    broadcasting error from inside the cascade."""
+    ctrl, t, p = _clean("rhqp")
+    ctrl3 = controller.Controller(ROBOT, (*ctrl.levels, (tasks.JointTask(dofs=(3, 4)),)))
+    p3 = ctrl3.default_params(t)
+
+    def raises(match, params=p, state=None, c=ctrl):
+        with pytest.raises(ValueError, match=match):
+            jax.eval_shape(c.control, t, params, state)
+
+    raises(r"params.targets must hold, per level, one entry per task \(\[2, 1, 1\] tasks\)",
+           params=p, c=ctrl3)
+    raises(r"state does not fit this controller", state=ctrl3.init_state())
+    raises(r"state does not fit", params=p3, state=ctrl.init_state(), c=ctrl3)
+    g = p.gains[0][0]._replace(kp=jnp.ones(5))
+    raises(r"level 1, task 1 .*gains.kp shape \(5,\), expected \(\) or \(6,\)",
+           params=p._replace(gains=((g, p.gains[0][1]), *p.gains[1:])))
+    tg = p.targets[1][0]._replace(q=jnp.zeros(3))
+    raises(r"level 2, task 1.*target.q: shape \(3,\), expected \(15,\)",
+           params=p._replace(targets=(p.targets[0], (tg,))))
+    tg = p.targets[0][0]._replace(rot=jnp.zeros(4))  # a quaternion
+    raises(r"level 1, task 1.*target.rot: shape \(4,\), expected \(3, 3\)",
+           params=p._replace(targets=((tg, p.targets[0][1]), *p.targets[1:])))
+    raises(r"a FrameTask needs a FrameTarget, got JointTarget",
+           params=p._replace(targets=((p.targets[1][0], p.targets[0][1]), *p.targets[1:])))
+    raises(r"bounds.tau_min: shape \(14,\), expected \(15,\)",
+           params=p._replace(bounds=p.bounds._replace(tau_min=p.bounds.tau_min[:14])))
+    slack = controller.Controller(ROBOT, ctrl.levels, cascade.CascadeConfig(slack_bounds=True))
+    raises(r"bounds.slack_min\[0\] \(level 1\): shape \(0,\), expected \(12,\)", params=p, c=slack)
+    # The right ones trace.
+    jax.eval_shape(ctrl3.control, t, p3, ctrl3.init_state())
+    jax.eval_shape(slack.control, t, slack.default_params(t), None)
 
 
 @pytest.mark.timeout(60)
@@ -500,8 +562,9 @@ def test_not_positive_definite_mass_matrix_is_rejected(formulation):
 
 @pytest.mark.timeout(120)
 def test_fallback_respects_the_finite_side_of_a_half_poisoned_bound():
-    """τ̲_j finite and τ̄_j NaN / ±inf: the fallback keeps τ_j ≥ τ̲_j (found by scripts/fuzz.py:
-    a non-finite limit used to be replaced by 0)."""
+    """τ̲_j finite and τ̄_j NaN / −inf: the fallback keeps τ_j ≥ τ̲_j (found by scripts/fuzz.py:
+    a non-finite limit used to be replaced by 0); τ̄_j = +inf (no upper limit) is accepted and
+    the cascade's τ_j ≥ τ̲_j too."""
     ctrl, t, p = _clean("rhqp")
     f = step("rhqp")
     j = 2
@@ -510,8 +573,71 @@ def test_fallback_respects_the_finite_side_of_a_half_poisoned_bound():
         b = p.bounds._replace(tau_min=lo, tau_max=p.bounds.tau_max.at[j].set(val))
         tau, info, _ = f(t, p._replace(bounds=b), ctrl.init_state())
         assert np.all(np.isfinite(np.asarray(tau)))
-        assert float(tau[j]) >= 10.0
-        assert status_of(info) & cascade.NON_FINITE_INPUT
+        assert float(tau[j]) >= 10.0 - BOUND_TOL
+        assert bool(status_of(info) & cascade.NON_FINITE_INPUT) == (val != np.inf), val
+
+
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("formulation", ["rhqp", "hqp"])
+def test_absent_limits_mean_no_limit(formulation):
+    """−inf lower and +inf upper limits (torque and acceleration) are "no limit": the step is
+    accepted (no NON_FINITE_INPUT) and gives the torque of the same step with those limits at
+    ±1e12, a finite limit that is never active here (to 1e-9 relative, float64)."""
+    ctrl, t, p = _clean(formulation)
+    f = step(formulation)
+    b = p.bounds
+
+    def opened(big):
+        return b._replace(tau_min=b.tau_min.at[0].set(-big), tau_max=b.tau_max.at[7].set(big),
+                          qdd_min=jnp.full(NV, -big), qdd_max=jnp.full(NV, big))
+
+    tau_inf, info_inf, state_inf = f(t, p._replace(bounds=opened(jnp.inf)), ctrl.init_state())
+    tau_big, info_big, _ = f(t, p._replace(bounds=opened(1e12)), ctrl.init_state())
+    assert status_of(info_inf) == status_of(info_big) == cascade.OK
+    scale = float(jnp.max(jnp.abs(tau_big)))
+    np.testing.assert_allclose(np.asarray(tau_inf), np.asarray(tau_big), rtol=0,
+                               atol=1e-9 * scale)
+    assert_finite_tree((state_inf, info_inf))
+
+
+@pytest.mark.timeout(120)
+def test_actuator_without_ctrlrange_is_controlled(tmp_path):
+    """A motor without ``ctrlrange`` has ±inf torque limits; the controller used to reject
+    every step of such a robot as non-finite input and return the fallback torque. Now the
+    joint task is tracked: τ = M q̈_d + h with q̈_d = kp (q_d − q) − kv q̇ (1 dof, float64,
+    1e-9 relative)."""
+    rb = robot.load(_xml(tmp_path, actuators='<motor joint="j"/>'), frames="s")
+    assert np.all(np.isneginf(rb.tau_min)) and np.all(np.isposinf(rb.tau_max))
+    ctrl = controller.Controller(rb, ((tasks.JointTask(dofs=(0,)),),))
+    q, qd = np.array([0.3]), np.array([-0.2])
+    t = jax.tree.map(jnp.asarray, fuzz.terms_at(rb, q, qd))
+    p = ctrl.default_params(t, kpj=50.0, kvj=4.0)
+    p = p._replace(targets=((tasks.JointTarget(q=jnp.array([1.0]), qd=jnp.zeros(1),
+                                               qdd=jnp.zeros(1)),),))
+    tau, info, _ = jax.jit(ctrl.control)(t, p)
+    assert int(info.status) == cascade.OK
+    qdd_d = 50.0 * (1.0 - q) - 4.0 * qd
+    want = np.asarray(t.M) @ qdd_d + np.asarray(t.h)
+    np.testing.assert_allclose(np.asarray(tau), want, rtol=1e-9)
+
+
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("formulation", ["rhqp", "hqp"])
+def test_nonpositive_regularization_weight_is_rejected(formulation):
+    """``reg_weight_i <= 0`` makes the last QP non-convex (it used to report OK at the
+    maximizer): the INVALID_WEIGHT bit alone, the documented fallback torque (1e-12), and the
+    warm start passed in returned unchanged."""
+    ctrl, t, p = _clean(formulation)
+    f = step(formulation)
+    _, _, warm = f(t, p, ctrl.init_state())
+    for w in (0.0, -1.0):
+        b = p.bounds._replace(reg_weight=p.bounds.reg_weight.at[3].set(w))
+        tau, info, state = f(t, p._replace(bounds=b), warm)
+        assert status_of(info) == cascade.INVALID_WEIGHT, status_of(info)
+        fb = fuzz.fallback_np(ctrl.config, jax.tree.map(np.asarray, t), b)
+        np.testing.assert_allclose(np.asarray(tau), fb, rtol=0, atol=1e-12 * np.abs(fb).max())
+        for a, c in zip(jax.tree.leaves(state), jax.tree.leaves(warm), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
 
 
 @pytest.mark.timeout(180)

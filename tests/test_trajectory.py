@@ -124,6 +124,12 @@ def test_spline_validation_and_gradient():
         trajectory.cubic_spline(jnp.asarray(T_KNOTS), jnp.zeros(5))
     with pytest.raises(ValueError, match="knots"):
         trajectory.cubic_spline(jnp.zeros(1), jnp.zeros((1, 2)))
+    # Repeated knots gave NaN coefficients, decreasing ones a silently wrong search.
+    for bad in ([0.0, 1.0, 1.0], [0.0, 2.0, 1.0], [0.0, np.nan, 1.0]):
+        with pytest.raises(ValueError, match="strictly increasing"):
+            trajectory.cubic_spline(jnp.asarray(bad), jnp.zeros((3, 2)))
+    # Traced knots are not checked (no concrete values), and still build.
+    jax.jit(trajectory.cubic_spline)(jnp.asarray(T_KNOTS), jnp.asarray(_points(5)))
     # Differentiable w.r.t. the waypoints: x(t) is linear in the points, so the gradient is the
     # cardinal basis; check it against a finite difference (1e-8).
     y = jnp.asarray(_points(5))
@@ -161,6 +167,16 @@ def test_min_jerk():
     (xp, xdp, _), (xm, xdm, _), (_, xd, xdd) = f(ts + eps), f(ts - eps), f(ts)
     np.testing.assert_allclose(xd, (xp - xm) / (2 * eps), atol=1e-7)
     np.testing.assert_allclose(xdd, (xdp - xdm) / (2 * eps), atol=1e-7)
+    # Integer inputs give the float profile (the duration used to be cast to int: T = 0.5 → 0).
+    for args in ((0, 1, 1, 0.5), (0, 1, 0.5, 0.25), (0, 3, 2, 0.3)):
+        got = trajectory.min_jerk(*args)
+        want = trajectory.min_jerk(*(float(a) for a in args))
+        for g, w in zip(got, want, strict=True):
+            assert jnp.issubdtype(g.dtype, jnp.floating)
+            np.testing.assert_allclose(g, w, rtol=1e-15)
+    for T_bad in (0.0, -1.0, np.nan):
+        with pytest.raises(ValueError, match="duration must be finite and > 0"):
+            trajectory.min_jerk(x0, x1, T_bad, 0.1)
 
 
 # ----------------------------------------------------------------------------- orientation
