@@ -198,6 +198,9 @@ def frame_rows(task: FrameTask, terms: Any, target: FrameTarget, gains: Gains) -
     e = jnp.concatenate([target.pos - terms.pos[f], orientation_error(target.rot, terms.rot[f])])
     ev = target.vel - terms.vel[f]
     xdd_d = target.acc[idx] + gains.kp * e[idx] + gains.kv * ev[idx]
+    if xdd_d.shape != (task.m,):  # e.g. (m,) gains broadcast against something else
+        raise ValueError(f"frame task on frame {f}, rows {task.rows}: target / gains give b of "
+                         f"shape {xdd_d.shape}, expected ({task.m},)")
     return TaskRows(A=terms.J[f][idx], b=xdd_d - terms.Jdqd[f][idx])
 
 
@@ -223,6 +226,9 @@ def joint_rows(task: JointTask, terms: Any, target: JointTarget, gains: Gains) -
     idx = np.asarray(task.dofs)
     A = jnp.asarray(np.eye(nv)[idx], dtype=terms.qd.dtype)
     b = target.qdd + gains.kp * (target.q - terms.q[idx]) + gains.kv * (target.qd - terms.qd[idx])
+    if b.shape != (task.m,):  # a wrong-length target or gain would broadcast silently
+        raise ValueError(f"joint task on dofs {task.dofs}: target / gains give b of shape "
+                         f"{b.shape}, expected ({task.m},)")
     return TaskRows(A=A, b=b)
 
 

@@ -315,6 +315,14 @@ def test_joint_rows_values_and_stack():
             tasks.JointTarget(z[:1], z[:1], z[:1]),
             tasks.Gains(jnp.asarray(0.0), jnp.asarray(5.0)),
         )
+    # A wrong-length target broadcast silently to a 3-entry b against a 1-row A.
+    with pytest.raises(ValueError, match=r"b of shape \(3,\), expected \(1,\)"):
+        tasks.joint_rows(
+            tasks.JointTask(dofs=(2,)),
+            terms,
+            tasks.JointTarget(jnp.zeros(3), z[:1], z[:1]),
+            tasks.Gains(jnp.asarray(1.0), jnp.asarray(5.0)),
+        )
 
 
 @pytest.mark.timeout(120)
