@@ -552,8 +552,15 @@ class ReachEnv:
                   + c.w_progress * progress - c.w_smooth * smooth - c.w_tau * agg["tau_sq"])
         reward = jnp.where(finite, reward, -c.fail_penalty).astype(dtype)
         _, _, kp = self._split_action(a, dtype)
+        # A step that ends non-finite has no error of its own: it reports the last finite
+        # state's (the step's start; a failure must not read as perfect tracking, 0 m) and no
+        # success.
+        dp_last = jnp.linalg.norm(e_p0, axis=-1)
+        dr_last = jnp.linalg.norm(e_r0, axis=-1)
         metrics = dict(
-            pos_err=jnp.mean(dp), rot_err=jnp.mean(dr), success=jnp.mean(within),
+            pos_err=jnp.where(finite, jnp.mean(dp), jnp.mean(dp_last)),
+            rot_err=jnp.where(finite, jnp.mean(dr), jnp.mean(dr_last)),
+            success=jnp.where(finite, jnp.mean(within), 0.0),
             tau_ratio=agg["tau_ratio"], tau_clamp=agg["tau_clamp"], clip=agg["clip"],
             qp_not_solved=agg["qp_not_solved"], fallback=agg["fallback"], kp=jnp.mean(kp),
         )

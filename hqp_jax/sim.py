@@ -81,8 +81,9 @@ class Metrics(NamedTuple):
     """Per-env summary of one rollout (add a leading batch axis when batched).
 
     Attributes:
-        rms_err: (nf,) RMS over steps of the frame position error ‖p − p_d‖ [mm].
-        max_err: (nf,) max over steps of the same [mm].
+        rms_err: (nf,) RMS over steps of the frame position error ‖p − p_d‖ [mm]; ``inf``
+            when the state went non-finite (``nonfinite``).
+        max_err: (nf,) max over steps of the same [mm] (``inf`` likewise).
         sat_frac: () fraction of (step, joint) entries with the torque at a limit
             (``τ ≥ 0.999 τ̄`` or ``τ ≤ 0.999 τ̲`` for the usual τ̲ < 0 < τ̄).
         max_prim_res: () max over steps and QPs of the QP primal residual.
@@ -439,8 +440,9 @@ def rollout(
     s_err, m_err, n_sat, m_prim, n_ns, n_nf, bad, s_cost, n_full = acc
     bad = bad | ~(jnp.all(jnp.isfinite(d_end.qpos)) & jnp.all(jnp.isfinite(d_end.qvel)))
     metrics = Metrics(
-        rms_err=1e3 * _safe_sqrt(s_err / steps),
-        max_err=1e3 * m_err,
+        # A non-finite state has no tracking error: inf, not the 0 its sanitized steps sum to.
+        rms_err=jnp.where(bad, jnp.inf, 1e3 * _safe_sqrt(s_err / steps)),
+        max_err=jnp.where(bad, jnp.inf, 1e3 * m_err),
         sat_frac=n_sat.astype(dtype) / (steps * nv),
         max_prim_res=m_prim,
         n_not_solved=n_ns,
@@ -649,7 +651,7 @@ def batched_rollout(
         raise ValueError(f"mode must be 'map' or 'loop', got {mode!r}")
     devices = tuple(jax.devices()) if devices is None else tuple(devices)
     traces = tuple(traces)
-    b = int(jax.tree.leaves(inputs)[0].shape[0])
+    b = batch_size(inputs)
     chunk = default_chunk(b, devices) if chunk is None else int(chunk)
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
@@ -671,6 +673,19 @@ def batched_rollout(
     padded = jax.tree.map(lambda x: _pad(x, per_dev * nd), inputs)
     res = fn(*shard_args(devices, mx, padded, ref))
     return jax.tree.map(lambda y: y[:b], res) if per_dev * nd != b else res
+
+
+def batch_size(inputs: EnvInputs) -> int:
+    """The common leading axis B of every :class:`EnvInputs` leaf; ``ValueError`` when the
+    leaves disagree (padding would otherwise give the short ones' last env to the rest)."""
+    flat = jax.tree_util.tree_flatten_with_path(inputs)[0]
+    sizes = {jax.tree_util.keystr(k): (np.shape(v)[0] if np.ndim(v) else None) for k, v in flat}
+    if any(v is None for v in sizes.values()) or len(set(sizes.values())) != 1:
+        raise ValueError(f"every EnvInputs leaf needs the same leading batch axis; got {sizes}")
+    b = next(iter(sizes.values()))
+    if b < 1:
+        raise ValueError("the batch is empty")
+    return int(b)
 
 
 def _pad(x, n: int):

@@ -74,6 +74,16 @@ def parse_args(argv=None):
             setattr(a, k, v)
     if a.n < 1 or a.steps < 1 or a.chunk < 1 or a.reps < 1:
         p.error("--n, --steps, --chunk and --reps must be >= 1")
+    for k in RANGES:
+        lo, hi = getattr(a, f"{k}_range")
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
+            p.error(f"--{k}-range needs finite 0 < LO <= HI (log-spaced), got {lo} {hi}")
+    for name, positive in (("duration", True), ("noise", False), ("amplitude", False)):
+        v = getattr(a, name)
+        if not (math.isfinite(v) and (v > 0 if positive else v >= 0)):
+            p.error(f"--{name} must be a finite number {'> 0' if positive else '>= 0'}, got {v}")
+    if pathlib.Path(a.out).exists() and not pathlib.Path(a.out).is_dir():
+        p.error(f"--out {a.out} exists and is not a folder")
     return a
 
 
@@ -124,6 +134,20 @@ def rows_csv(cols, rows) -> str:
     for r in rows:
         w.writerow([repr(float(v)) if isinstance(v, float) else v for v in r])
     return buf.getvalue()
+
+
+def chunk_matches(path, idx0: int, gains: np.ndarray) -> bool:
+    """Whether the chunk file at ``path`` holds exactly the combinations ``idx0 …`` with these
+    (kp, kv, kvj) (written with ``repr``, so compared exactly)."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    try:
+        idx = [int(r["idx"]) for r in rows]
+        got = np.asarray([[float(r[k]) for k in ("kp", "kv", "kvj")] for r in rows])
+    except (KeyError, ValueError):
+        return False
+    return (idx == list(range(idx0, idx0 + len(gains)))
+            and got.shape == gains.shape and bool(np.all(got == gains)))
 
 
 def chunk_rows(idx0, gains, m, reps, nf):
@@ -232,6 +256,11 @@ def main(argv=None) -> int:
     n_chunks = -(-len(gains) // a.chunk)
     path = [out / f"chunk_{c:05d}.csv" for c in range(n_chunks)]
     done = [p.exists() for p in path]
+    for c in np.flatnonzero(done):  # a chunk is reused only if it holds these combinations
+        if not chunk_matches(path[c], c * a.chunk, gains[c * a.chunk : (c + 1) * a.chunk]):
+            print(f"error: {path[c]} holds other combinations than this sweep's chunk {c} "
+                  "(files of another sweep?); use another --out", file=sys.stderr)
+            return 2
     robot = robot_mod.load()
     cols = columns(robot.frame_names)
     print(f"[gain_sweep] {len(gains)} combinations x {a.reps} poses, {a.steps} steps, "

@@ -106,6 +106,16 @@ def parse_args(argv=None):
               "unroll_length", "batch_size", "num_minibatches", "updates_per_batch"):
         if getattr(a, k) < 1:
             p.error(f"--{k.replace('_', '-')} must be >= 1")
+    if any(h < 1 for h in a.hidden):
+        p.error(f"--hidden layer sizes must be >= 1, got {a.hidden}")
+    for k, lo, hi in (("learning_rate", 0.0, math.inf), ("discounting", 0.0, 1.0)):
+        v = getattr(a, k)
+        if not (lo < v <= hi and math.isfinite(v)):
+            p.error(f"--{k.replace('_', '-')} must be in ({lo}, {hi}], got {v}")
+    if not (math.isfinite(a.entropy_cost) and a.entropy_cost >= 0):
+        p.error(f"--entropy-cost must be a finite number >= 0, got {a.entropy_cost}")
+    if pathlib.Path(a.out).exists() and not pathlib.Path(a.out).is_dir():
+        p.error(f"--out {a.out} exists and is not a folder")
     if (a.batch_size * a.num_minibatches) % a.num_envs:
         p.error("batch_size * num_minibatches must be a multiple of num_envs (Brax's PPO)")
     return a
@@ -242,10 +252,9 @@ def main(argv=None) -> int:
     out = pathlib.Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg_path, prog_path = out / "config.json", out / "progress.json"
-    if a.fresh:
-        for p in (cfg_path, prog_path):
-            if p.exists():
-                p.unlink()
+    if a.fresh:  # the old checkpoints too: pruning keeps the two highest chunk numbers
+        for p in (cfg_path, prog_path, *(out / "ckpt").glob("params_*.npz")):
+            p.unlink(missing_ok=True)
     old = checkpoint.pin_config(cfg_path, cfg)
     if old is not None:
         log(f"error: {out} holds a run with other settings:\n  {old}\nvs\n  {cfg}\n"

@@ -16,7 +16,9 @@ error [mm²] (``tuning.tracking_cost``, optional ``--effort`` weight on the norm
    ``--grid-reps`` training tasks (forward rollouts), best by the same score.
 3. **Held-out evaluation**: ``--eval`` tasks from another seed, for the paper's gains, the
    tuned ones, the grid's best and (``--sweep DIR``) the best row of a ``gain_sweep.py`` table.
-   Score = mean over envs of the worst arm's RMS position error [mm] (gain_sweep's score).
+   Score = mean over envs of the worst arm's RMS position error [mm], inf when an env went
+   non-finite or got the fallback torque. (gain_sweep's score differs: per arm the RMS pooled
+   over its poses, then the worst arm; every method here is scored by this script's.)
 
 Outputs in ``--out``: ``state.npz`` (θ, optimizer state, history; written atomically after
 every iteration — a rerun after a kill resumes there), ``grid.csv``, ``loss_curve.png``,
@@ -78,6 +80,18 @@ def parse_args(argv=None):
             setattr(a, k, v)
     if min(a.iters, a.batch, a.steps, a.grid_reps, a.eval) < 1 or a.grid < 0:
         p.error("--iters, --batch, --steps, --grid-reps, --eval must be >= 1, --grid >= 0")
+    if a.chunk is not None and a.chunk < 1:
+        p.error(f"--chunk must be >= 1, got {a.chunk}")
+    for name in ("lr", "duration"):
+        if not (np.isfinite(getattr(a, name)) and getattr(a, name) > 0):
+            p.error(f"--{name} must be a finite number > 0, got {getattr(a, name)}")
+    for name in ("effort", "noise"):
+        if not (np.isfinite(getattr(a, name)) and getattr(a, name) >= 0):
+            p.error(f"--{name} must be a finite number >= 0, got {getattr(a, name)}")
+    if a.sweep is not None and not (pathlib.Path(a.sweep) / "results.csv").exists():
+        p.error(f"--sweep {a.sweep}: no results.csv there (run scripts/gain_sweep.py first)")
+    if pathlib.Path(a.out).exists() and not pathlib.Path(a.out).is_dir():
+        p.error(f"--out {a.out} exists and is not a folder")
     return a
 
 
@@ -181,9 +195,13 @@ def main(argv=None) -> int:
             batch = batch0 if it == it0 else tasks(a.batch, seed=1000 * a.seed + it)
             ts = time.time()
             (loss, _), g = grad_c(state["theta"], batch)
-            g = jnp.where(jnp.isfinite(g), g, 0.0)  # a non-finite gradient never moves θ
-            upd, opt_state = opt.update(g, state["opt"], state["theta"])
-            theta = box.project(optax.apply_updates(state["theta"], upd))
+            if bool(jnp.all(jnp.isfinite(g))):
+                upd, opt_state = opt.update(g, state["opt"], state["theta"])
+                theta = box.project(optax.apply_updates(state["theta"], upd))
+            else:  # a non-finite gradient (some env diverged) never moves θ: no Adam step
+                theta, opt_state = state["theta"], state["opt"]  # (its momentum would)
+                print(f"[tune_gains] iteration {it}: non-finite gradient, step skipped",
+                      file=sys.stderr)
             jax.block_until_ready(theta)
             state["theta"], state["opt"] = theta, opt_state
             state["loss"][it] = float(loss)
@@ -197,8 +215,9 @@ def main(argv=None) -> int:
 
     # --- forward evaluation of gain sets on a task set ----------------------------------------
     def evaluate(gain_rows: np.ndarray, env: sim.EnvInputs) -> dict:
-        """Per gain row: score (mean over envs of the worst arm's RMS [mm]), mean RMS, max
-        error [mm], saturation fraction, non-finite envs."""
+        """Per gain row: score (mean over envs of the worst arm's RMS [mm]; inf when an env
+        went non-finite or got the fallback torque), mean RMS, max error [mm], saturation
+        fraction, non-finite envs."""
         n_env = env.qpos0.shape[0]
         rows = np.repeat(gain_rows, n_env, axis=0)
         inputs = jax.tree.map(lambda x: jnp.tile(x, (len(gain_rows),) + (1,) * (x.ndim - 1)),
@@ -212,7 +231,8 @@ def main(argv=None) -> int:
         g = len(gain_rows)
         rms = m.rms_err.reshape(g, n_env, -1)
         bad = m.nonfinite.reshape(g, n_env)
-        worst = np.where(bad, np.inf, rms.max(axis=-1))
+        fallback = m.n_nonfinite_input.reshape(g, n_env) > 0
+        worst = np.where(bad | fallback, np.inf, rms.max(axis=-1))
         return dict(score=worst.mean(axis=1), rms_mean=rms.mean(axis=(1, 2)),
                     max_err=m.max_err.reshape(g, n_env, -1).max(axis=(1, 2)),
                     sat_frac=m.sat_frac.reshape(g, n_env).mean(axis=1),

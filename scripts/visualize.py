@@ -44,6 +44,8 @@ def main(argv=None) -> int:
     p.add_argument("--spawn", action="store_true", help="also open a rerun viewer")
     p.add_argument("--prefix", default="robot", help="entity-path prefix (default %(default)s)")
     args = p.parse_args(argv)
+    if args.bench_steps is not None and args.bench_steps < 1:
+        p.error(f"--bench-steps must be >= 1, got {args.bench_steps}")
 
     from hqp_jax import robot as robot_mod
     from hqp_jax import viz

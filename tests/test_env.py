@@ -204,6 +204,28 @@ def test_torque_limits_hold_for_random_and_extreme_actions(compiled):
     assert max(ratios) > 0.99, ratios  # some joint was driven to its (halved) limit
 
 
+@pytest.mark.offload
+@pytest.mark.timeout(300)
+def test_failed_step_reports_its_last_error_not_zero():
+    """A step that ends non-finite (here a NaN velocity fed in) ends the episode with the
+    penalty; its position / rotation error are the step start's (they used to read 0, perfect
+    tracking) and it is no success."""
+    rob = robot.load()
+    ctrl = controller.paper_controller(rob, nullspace_joints=rob.dof_names)
+    env = env_mod.ReachEnv(ctrl=ctrl, config=env_mod.ReachConfig(substeps=1, episode_length=3))
+    s0 = env.reset(jax.random.PRNGKey(0))
+    ps = s0.pipeline_state
+    bad = s0.replace(pipeline_state=ps._replace(data=ps.data.replace(
+        qvel=ps.data.qvel.at[3].set(jnp.nan))))
+    s1 = jax.jit(env.step)(bad, jnp.zeros(env.action_size))
+    assert float(s1.done) == 1.0 and float(s1.reward) == -env.config.fail_penalty
+    e_p0 = np.asarray(ps.goal_pos) - np.asarray(ps.hand_pos)
+    np.testing.assert_allclose(float(s1.metrics["pos_err"]),
+                               np.mean(np.linalg.norm(e_p0, axis=-1)), rtol=1e-12)
+    assert float(s1.metrics["pos_err"]) > 0 and float(s1.metrics["rot_err"]) >= 0
+    assert float(s1.metrics["success"]) == 0.0
+
+
 # ---------------------------------------------------------------------------------------------
 # PPO (Brax) through scripts/train_rl.py
 

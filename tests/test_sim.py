@@ -123,11 +123,26 @@ def test_bad_env_does_not_change_others(setup, clean):
         _assert_bit_identical(_env(bad, i), _env(clean, i))
     assert bool(bad.metrics.nonfinite[1])
     assert int(bad.metrics.n_nonfinite_input[1]) > 0
+    # its error metrics say so (they used to read 0 mm: the NaN steps were summed as 0)
+    assert np.all(np.isposinf(bad.metrics.rms_err[1]))
+    assert np.all(np.isposinf(bad.metrics.max_err[1]))
     # env 2: absurd gains (huge stiffness, negative damping).
     crazy = base._replace(kp=base.kp.at[2].set(1e12), kv=base.kv.at[2].set(-1e6))
     bad = run(setup, crazy)
     for i in (0, 1):
         _assert_bit_identical(_env(bad, i), _env(clean, i))
+
+
+@pytest.mark.timeout(60)
+def test_batch_leaves_must_agree(setup):
+    """A leaf with fewer envs than qpos0 used to be padded with its last env's value (env 1 ran
+    with env 0's gain); now every mismatch is a ValueError before anything is compiled."""
+    robot, mx, ctrl, ref, inputs = setup
+    for bad in (inputs._replace(kp=inputs.kp[:1]), inputs._replace(kv=jnp.ones(5)),
+                inputs._replace(kvj=jnp.asarray(10.0))):
+        with pytest.raises(ValueError, match="same leading batch axis"):
+            sim.batched_rollout(ctrl, mx, bad, STEPS, ref=ref)
+    assert sim.batch_size(inputs) == 3
 
 
 @pytest.mark.timeout(200)
