@@ -67,7 +67,8 @@ ADMM_IMPLS = ("auto", "xla", "kernel")
 
 # Status bits of CascadeInfo.status (0 = all good).
 OK = 0
-NON_FINITE_INPUT = 1  # non-finite terms/targets/gains/bounds: the fallback torque was returned
+NON_FINITE_INPUT = 1  # non-finite terms/targets/gains/bounds (an absent limit, −inf below or
+# +inf above, is not: it means "no limit"): the fallback torque was returned
 # (INFEASIBLE with the fallback torque: torque bounds with lower > upper were passed.)
 QP_NOT_SOLVED = 2  # some level's QP did not reach tolerance (see per-level status)
 CLIPPED = 4  # the safety clip changed τ by more than clip_tol
