@@ -1,6 +1,8 @@
 r"""Fixed-iteration primal-dual interior-point solver (Mehrotra predictor–corrector).
 
-Same problem, record and status codes as :mod:`hqp_jax.qp`::
+Same problem, record and status codes as :mod:`hqp_jax.qp` (except ``DUAL_INFEASIBLE``: an
+unbounded problem ends as ``MAX_ITER``; ``PRIMAL_INFEASIBLE`` needs OSQP's certificate on the
+normalized multipliers and ``‖y‖_∞ > 1e6``, or some ``l_i > u_i``)::
 
     minimize    1/2 x' P x + q' x
     subject to  l <= A x <= u          (l_i = u_i: equality; ±inf or |b| >= 1e20: no bound)
@@ -73,7 +75,8 @@ class IPMSettings:
             of 20 frozen at 1e-6; implicit: 0, within 7e-4 of float64).
         delta: relative proximal regularization of the reduced Newton matrix.
         step: fraction of the step to the boundary (0 < step < 1).
-        eps_abs, eps_rel: tolerances of the SOLVED status (OSQP's definitions, unscaled).
+        eps_abs, eps_rel: tolerances of the SOLVED status (OSQP's definitions, unscaled; in
+            float32 at least 1e-5 each, below which float32 cannot resolve the residuals).
         eps_prim_inf: tolerance of the primal-infeasibility certificate.
         grad: ``"unrolled"`` or ``"implicit"``.
         polish: after the iterations, solve the KKT system of the identified active set
@@ -335,8 +338,13 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
     yn = y / jnp.maximum(ny, 1e-300)
     cert = qpmod.ADMMSettings(eps_prim_inf=settings.eps_prim_inf)
     pinf, _ = qpmod._certificates(qp, jnp.zeros_like(x), yn, cert)
+    cross = qpmod.crossed(l, u)
+    if eq_rows:  # a declared equality row must hold finite l = u, else nothing is certified
+        ie = np.asarray(eq_rows, dtype=int)
+        solved = solved & jnp.all((l[ie] == u[ie]) & l_fin[ie])
     status = jnp.where(~ok, NON_FINITE, jnp.where(
-        solved, SOLVED, jnp.where(pinf & (ny > 1e6), PRIMAL_INFEASIBLE, MAX_ITER)))
+        solved & ~cross, SOLVED,
+        jnp.where((pinf & (ny > 1e6)) | cross, PRIMAL_INFEASIBLE, MAX_ITER)))
     x = jnp.where(ok, x, warm0.x)
     z = jnp.where(ok, z, warm0.z)
     y = jnp.where(ok, y, warm0.y)
@@ -367,8 +375,9 @@ def solve(qp: QP, settings: IPMSettings = IPMSettings(), warm: QPState | None = 
         qp: the problem (see :class:`hqp_jax.qp.QP`).
         settings: static :class:`IPMSettings`.
         warm: optional start; only ``x`` is used (interior-point methods restart their slacks).
-        eq_rows: static indices of the equality rows; ``None`` detects ``l == u`` at run time
-            (then every row takes part in the Schur complement).
+        eq_rows: static indices of the equality rows, which must hold finite ``l = u`` (else
+            the status is not SOLVED); ``None`` detects ``l == u`` at run time (then every row
+            takes part in the Schur complement).
 
     Returns:
         :class:`hqp_jax.qp.QPSolution` (``polished``: the active-set polish was accepted).

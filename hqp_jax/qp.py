@@ -59,14 +59,19 @@ The Ruiz scale factors are preconditioners (the exact solution does not depend o
 Status codes (module constants): ``SOLVED`` if ``prim_res <= eps_abs + eps_rel max(|Ax|, |z|)``
 and ``dual_res <= eps_abs + eps_rel max(|Px|, |A'y|, |q|)`` (infinity norms, unscaled);
 ``PRIMAL_INFEASIBLE`` / ``DUAL_INFEASIBLE`` from OSQP's certificates on the last iterate
-differences ``dy`` / ``dx``; ``NON_FINITE`` when any input is NaN (or ``P``, ``q``, ``A`` hold an
-inf) -- the output is then the (sanitised) warm start or zeros, never NaN, and so are gradients;
-otherwise ``MAX_ITER``.
+differences ``dy`` / ``dx``, and ``PRIMAL_INFEASIBLE`` whenever some ``l_i > u_i``;
+``NON_FINITE`` when the problem data hold a NaN (or ``P``, ``q``, ``A`` an inf, or a bound an
+infinity on the wrong side, ``l_i = +inf`` / ``u_i = −inf``) -- the output is then the
+(sanitised) warm start or zeros, never NaN, and so are gradients; otherwise ``MAX_ITER``. A
+non-finite warm start is not bad data: its non-finite entries are replaced by 0. Shapes are
+checked when traced (one problem per call; ``ValueError`` otherwise).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 from typing import NamedTuple
 
 import jax
@@ -186,18 +191,22 @@ class ADMMSettings:
         _int("polish_iters", 1)
         _int("polish_rounds", 1)
         _int("unroll", 1)
+        def real(v):  # a finite real number (numpy scalars included), not a bool
+            return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+
         for name in ("rho", "rho_eq_scale", "rho_min", "sigma", "eps_prim_inf", "eps_dual_inf"):
             v = getattr(self, name)
-            if not (isinstance(v, int | float) and v > 0):
-                raise ValueError(f"ADMMSettings.{name} must be a positive float, got {v!r}")
+            if not (real(v) and v > 0):
+                raise ValueError(f"ADMMSettings.{name} must be a finite number > 0, got {v!r}")
         for name in ("eps_abs", "eps_rel"):
             v = getattr(self, name)
-            if not (isinstance(v, int | float) and v >= 0):
-                raise ValueError(f"ADMMSettings.{name} must be a float >= 0, got {v!r}")
+            if not (real(v) and v >= 0):
+                raise ValueError(f"ADMMSettings.{name} must be a finite number >= 0, got {v!r}")
         for name in ("polish_rho", "polish_delta"):
             v = getattr(self, name)
-            if v is not None and not (isinstance(v, int | float) and v > 0):
-                raise ValueError(f"ADMMSettings.{name} must be None or a positive float, got {v!r}")
+            if v is not None and not (real(v) and v > 0):
+                raise ValueError(
+                    f"ADMMSettings.{name} must be None or a finite number > 0, got {v!r}")
         if not (isinstance(self.alpha, int | float) and 0 < self.alpha < 2):
             raise ValueError(f"ADMMSettings.alpha must lie in (0, 2), got {self.alpha!r}")
         if not isinstance(self.polish, bool):
@@ -279,16 +288,21 @@ def _ruiz(P, q, A, iters):
 
 
 def _sanitize(qp: QP, warm: QPState | None):
-    """Double-where guard: replace a non-finite problem by a harmless one (no NaN in any branch)."""
+    """Double-where guard: replace a non-finite problem by a harmless one (no NaN in any branch).
+
+    Non-finite: NaN anywhere, ±inf in P, q, A, or an infinity on the wrong side of a bound
+    (``l_i = +inf``, ``u_i = −inf``); ``−inf`` below and ``+inf`` above mean "no bound"."""
     P, q, A, l, u = qp
     ok = (
         jnp.all(jnp.isfinite(P))
         & jnp.all(jnp.isfinite(q))
         & jnp.all(jnp.isfinite(A))
-        & ~jnp.any(jnp.isnan(l))
-        & ~jnp.any(jnp.isnan(u))
+        & ~jnp.any(jnp.isnan(l) | (l == jnp.inf))
+        & ~jnp.any(jnp.isnan(u) | (u == -jnp.inf))
     )
     n, m = q.shape[0], l.shape[0]
+    if warm is not None:
+        _warm_arrays(warm, n, m, q.dtype)  # shapes only (raises on a mismatch)
     eye = jnp.eye(n, dtype=P.dtype)
     P = jnp.where(ok, P, eye)
     q = jnp.where(ok, q, 0.0)
@@ -331,11 +345,14 @@ def _warm_arrays(warm: QPState | None, n: int, m: int, dtype) -> tuple[Array, Ar
 
 
 def _cast(qp: QP) -> QP:
-    dtype = jnp.result_type(*qp)
-    if not jnp.issubdtype(dtype, jnp.floating):
-        dtype = jnp.result_type(float)
-    P, q, A, l, u = (jnp.asarray(v, dtype) for v in qp)
+    """``qp`` in a common float dtype with P symmetrized; raises unless it is one problem."""
+    (P, q, A, l, u), _, _, _ = _one_qp(qp)
     return QP(0.5 * (P + P.T), q, A, l, u)
+
+
+def crossed(l: Array, u: Array) -> Array:
+    """Whether some row has ``l_i > u_i`` (no x satisfies it: reported PRIMAL_INFEASIBLE)."""
+    return jnp.any(l > u)
 
 
 # --------------------------------------------------------------------------------------------
@@ -559,9 +576,10 @@ def _solve_core(settings: ADMMSettings, qp: QP, warm: QPState | None) -> QPSolut
         ~ok,
         NON_FINITE,
         jnp.where(
-            solved,
+            solved & ~crossed(qp.l, qp.u),
             SOLVED,
-            jnp.where(pinf, PRIMAL_INFEASIBLE, jnp.where(dinf, DUAL_INFEASIBLE, MAX_ITER)),
+            jnp.where(pinf | crossed(qp.l, qp.u), PRIMAL_INFEASIBLE,
+                      jnp.where(dinf, DUAL_INFEASIBLE, MAX_ITER)),
         ),
     ).astype(jnp.int32)
     x = jnp.where(ok, x, warm0.x)

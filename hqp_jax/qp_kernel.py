@@ -199,7 +199,9 @@ def _solve_padded(P, q, A, l, u, x0, z0, y0, *, n: int, m: int, s: qpmod.ADMMSet
     real = lax.broadcasted_iota(jnp.int32, (N,), 0) < n
 
     # sanitize (qp._sanitize): a non-finite problem becomes a harmless one
-    ok = _all(_fin(P)) & _all(_fin(q)) & _all(_fin(A)) & _all(l == l) & _all(u == u)
+    # (l_i = +inf or u_i = −inf, an infinity on the wrong side, is non-finite too; NaN fails <)
+    ok = _all(_fin(P)) & _all(_fin(q)) & _all(_fin(A)) & _all(l < jnp.inf) & _all(u > -jnp.inf)
+    cross = ~_all(~(l > u))  # some l_i > u_i: PRIMAL_INFEASIBLE (qp.crossed)
     P = jnp.where(ok, P, jnp.where(eye, 1.0, 0.0))
     q = jnp.where(ok, q, 0.0)
     A = jnp.where(ok, A, 0.0)
@@ -291,8 +293,10 @@ def _solve_padded(P, q, A, l, u, x0, z0, y0, *, n: int, m: int, s: qpmod.ADMMSet
     # Typed constants: Pallas's Triton lowering gives a weak-typed Python-scalar case of a 0-d
     # where the predicate's i1 type, which the GPU's Triton parser refuses (tests/triton_verify.py).
     const = lambda v: jnp.asarray(v, dtype)  # noqa: E731
-    status = jnp.where(~ok, const(qpmod.NON_FINITE), jnp.where(solved, const(qpmod.SOLVED), (
-        jnp.where(pinf, const(qpmod.PRIMAL_INFEASIBLE), jnp.where(
+    cross = cross & ok
+    status = jnp.where(~ok, const(qpmod.NON_FINITE), jnp.where(
+        solved & ~cross, const(qpmod.SOLVED), (
+        jnp.where(pinf | cross, const(qpmod.PRIMAL_INFEASIBLE), jnp.where(
             dinf, const(qpmod.DUAL_INFEASIBLE), const(qpmod.MAX_ITER))))))
     x, z, y = jnp.where(ok, x, x0), jnp.where(ok, z, z0), jnp.where(ok, y, y0)
     prim, dual = jnp.where(ok, prim, 0.0), jnp.where(ok, dual, 0.0)

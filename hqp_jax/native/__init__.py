@@ -184,6 +184,8 @@ def _solve_fwd_only(settings: qpmod.ADMMSettings, qp: qpmod.QP,
                     warm: qpmod.QPState | None) -> qpmod.QPSolution:
     build()
     (P, q, A, l, u), dtype, n, m = qpmod._one_qp(qp)
+    if np.dtype(dtype) not in _TARGETS:
+        raise ValueError(f"native.solve: float32 or float64 data only, got {np.dtype(dtype)}")
     x0, z0, y0 = qpmod._warm_arrays(warm, n, m, dtype)
     vec = lambda k: jax.ShapeDtypeStruct((k,), dtype)
     scal = jax.ShapeDtypeStruct((), dtype)

@@ -307,7 +307,10 @@ class Solver {
     for (int i = 0; i < n * n; ++i) ok &= std::isfinite(P[i]);
     for (int i = 0; i < n; ++i) ok &= std::isfinite(q[i]);
     for (int i = 0; i < m * n; ++i) ok &= std::isfinite(A[i]);
-    for (int i = 0; i < m; ++i) ok &= !std::isnan(l[i]) && !std::isnan(u[i]);
+    // NaN, or an infinity on the wrong side (l = +inf, u = -inf): non-finite (qp._sanitize).
+    for (int i = 0; i < m; ++i) ok &= l[i] < inf && u[i] > -inf;
+    bool cross = false;  // some l_i > u_i: PRIMAL_INFEASIBLE (qp.crossed)
+    for (int i = 0; i < m; ++i) cross |= ok && l[i] > u[i];
     for (int i = 0; i < n; ++i)
       for (int j = 0; j < n; ++j)
         P_[i * n + j] = ok ? T(0.5) * (P[i * n + j] + P[j * n + i]) : T(i == j);
@@ -384,7 +387,9 @@ class Solver {
     const bool solved = r.prim <= T(s_.eps_abs) + T(s_.eps_rel) * r.ptol &&
                         r.dual <= T(s_.eps_abs) + T(s_.eps_rel) * r.dtol;
     int st = kMaxIter;
-    if (solved) {
+    if (cross) {
+      st = kPrimalInf;
+    } else if (solved) {
       st = kSolved;
     } else {
       bool pinf, dinf;
