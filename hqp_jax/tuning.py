@@ -123,7 +123,9 @@ def batch_loss(
     remat: bool = True,
 ) -> tuple[jax.Array, sim.Metrics]:
     """Mean of :func:`rollout_loss` over a batch (leading axis B of ``inputs``); metrics per
-    env. Every env is independent, so ``∂(mean)/∂θ_shared`` is the mean of the envs'."""
+    env. Every env is independent, so ``∂(mean)/∂θ_shared`` is the mean of the envs'. One env
+    that diverges makes the mean (and its gradient) non-finite: ``scripts/tune_gains.py``
+    then skips the step rather than update θ from the other envs alone."""
     losses, metrics = jax.vmap(
         lambda e: rollout_loss(ctrl, mx, e, steps, ref, weights, remat),
         axis_name=sim.BATCH_AXIS)(inputs)
