@@ -94,7 +94,8 @@ def parse_args(argv=None):
                    help="also run each rollout (controlled and physics-only) once under "
                         "jax.profiler and report its device kernel time by the controller's "
                         "named scopes (hqp.*) and, on a GPU, the device's idle gaps by the "
-                        "kernels around them")
+                        "kernels around them; the optimized HLO is written next to each trace "
+                        "(DIR/b<batch>[_physics].hlo.txt) to map its ops later")
     p.add_argument("--largest", action="store_true",
                    help="after --batches, find the largest batch that fits and measure it: "
                         "predicted from the measured batches' compiled memory (arguments + "
@@ -538,6 +539,9 @@ def main(argv=None) -> int:
             rec["quality"] = quality(mt, steps)
         if a.trace:
             name = f"b{batch}" if isinstance(out, sim.Rollout) else f"b{batch}_physics"
+            os.makedirs(a.trace, exist_ok=True)  # the optimized HLO, to map a kept trace's ops
+            with open(os.path.join(a.trace, f"{name}.hlo.txt"), "w") as f:
+                f.write(hlo)
             rec["kernels"] = br = kernel_breakdown(
                 lambda: compiled(*args), hlo, os.path.join(a.trace, name),
                 batch, steps, untraced_s=best)

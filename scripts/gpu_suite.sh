@@ -165,9 +165,11 @@ case "$PHASE" in
     # reading; then float64 (the Gram-Schmidt kernel's in-kernel projection, 7ec54a3 and
     # cdfdff0, has not run in float64 on a GPU).
     b16=(python3 scripts/bench_gpu.py --batches 16384 --steps 100 --repeats 2)
-    step 150 idle_16k "${b16[@]}" --trace /tmp/i16 --json "$OUT/idle_16k.json"
+    # (150 s was too short on an H200, 2026-12-24: killed after the controlled trace.)
+    step 330 idle_16k "${b16[@]}" --trace /tmp/i16 --json "$OUT/idle_16k.json"
     f=$(find /tmp/i16/b16384 -name "*.xplane.pb" 2>/dev/null | head -1)
     [ -n "$f" ] && gzip -c "$f" > "$OUT/idle_16k_ctrl.xplane.pb.gz"
+    gzip -c /tmp/i16/b16384.hlo.txt > "$OUT/idle_16k_ctrl.hlo.txt.gz"
     step 90 x64_16k "${b16[@]}" --skip-physics --x64 --json "$OUT/x64_16k.json"
     ;;
   qp)
