@@ -40,21 +40,25 @@ def _qp(l=L, u=U):
     return qp.QP(*(jnp.asarray(v, jnp.float64) for v in (P, Q, A, l, u)))
 
 
-@pytest.mark.timeout(300)
-@pytest.mark.parametrize("name", sorted(SOLVERS))
-def test_crossed_bounds_and_wrong_side_infinities(name):
-    solve = SOLVERS[name]
+@pytest.mark.offload  # ~1 min of compiling five solvers: runs in the child pytest (conftest.py)
+@pytest.mark.timeout(400)
+def test_crossed_bounds_and_wrong_side_infinities():
+    for name in sorted(SOLVERS):
+        _check_rules(name, SOLVERS[name])
+
+
+def _check_rules(name, solve):
     ok = solve(_qp())
     assert int(ok.status) == qp.SOLVED
     np.testing.assert_allclose(np.asarray(ok.x), [-1.0, -1.0], atol=1e-8)
     # l_0 = 1 > u_0 = 0: no x satisfies row 0 (the ADMM's clip made it A x = u, "SOLVED").
     bad = solve(_qp(l=[1.0, -1.0], u=[0.0, 1.0]))
-    assert int(bad.status) == qp.PRIMAL_INFEASIBLE, int(bad.status)
+    assert int(bad.status) == qp.PRIMAL_INFEASIBLE, (name, int(bad.status))
     for l, u in (([np.inf, -1.0], U), (L, [1.0, -np.inf]), ([np.inf, -np.inf], [np.inf, np.inf])):
         s = solve(_qp(l=l, u=u))
-        assert int(s.status) == qp.NON_FINITE, (l, u, int(s.status))
+        assert int(s.status) == qp.NON_FINITE, (name, l, u, int(s.status))
         for v in (s.x, s.z, s.y, s.prim_res, s.dual_res):
-            assert np.all(np.isfinite(np.asarray(v))), (l, u)
+            assert np.all(np.isfinite(np.asarray(v))), (name, l, u)
     # −inf below and +inf above are "no bound": the unconstrained optimum x = −q.
     free = solve(_qp(l=[-np.inf, -np.inf], u=[np.inf, np.inf]))
     assert int(free.status) == qp.SOLVED
