@@ -543,8 +543,9 @@ class ReachEnv:
         e_p, e_r = self._errors(nxt)
         dp = jnp.linalg.norm(e_p, axis=-1)  # (n_h,)
         dr = jnp.linalg.norm(e_r, axis=-1)
-        progress = (jnp.sum(jnp.linalg.norm(e_p0, axis=-1) - dp) / c.dist_ref
-                    + c.w_rot * jnp.sum(jnp.linalg.norm(e_r0, axis=-1) - dr))
+        dp0 = jnp.linalg.norm(e_p0, axis=-1)  # at the step's start
+        dr0 = jnp.linalg.norm(e_r0, axis=-1)
+        progress = jnp.sum(dp0 - dp) / c.dist_ref + c.w_rot * jnp.sum(dr0 - dr)
         within = ((dp < c.pos_tol) & (dr < c.rot_tol)).astype(dtype)
         finite = jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
         smooth = jnp.sum((a - core.prev_action) ** 2) / self.action_size
@@ -555,11 +556,9 @@ class ReachEnv:
         # A step that ends non-finite has no error of its own: it reports the last finite
         # state's (the step's start; a failure must not read as perfect tracking, 0 m) and no
         # success.
-        dp_last = jnp.linalg.norm(e_p0, axis=-1)
-        dr_last = jnp.linalg.norm(e_r0, axis=-1)
         metrics = dict(
-            pos_err=jnp.where(finite, jnp.mean(dp), jnp.mean(dp_last)),
-            rot_err=jnp.where(finite, jnp.mean(dr), jnp.mean(dr_last)),
+            pos_err=jnp.where(finite, jnp.mean(dp), jnp.mean(dp0)),
+            rot_err=jnp.where(finite, jnp.mean(dr), jnp.mean(dr0)),
             success=jnp.where(finite, jnp.mean(within), 0.0),
             tau_ratio=agg["tau_ratio"], tau_clamp=agg["tau_clamp"], clip=agg["clip"],
             qp_not_solved=agg["qp_not_solved"], fallback=agg["fallback"], kp=jnp.mean(kp),

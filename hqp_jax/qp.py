@@ -572,13 +572,14 @@ def _solve_core(settings: ADMMSettings, qp: QP, warm: QPState | None) -> QPSolut
     dx = f.D * (s.x - s_prev.x)
     dy = f.E * (s.y - s_prev.y) / f.c
     pinf, dinf = _certificates(qp, dx, dy, settings)
+    cross = crossed(qp.l, qp.u)
     status = jnp.where(
         ~ok,
         NON_FINITE,
         jnp.where(
-            solved & ~crossed(qp.l, qp.u),
+            solved & ~cross,
             SOLVED,
-            jnp.where(pinf | crossed(qp.l, qp.u), PRIMAL_INFEASIBLE,
+            jnp.where(pinf | cross, PRIMAL_INFEASIBLE,
                       jnp.where(dinf, DUAL_INFEASIBLE, MAX_ITER)),
         ),
     ).astype(jnp.int32)

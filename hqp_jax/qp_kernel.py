@@ -455,10 +455,10 @@ def _pack(prim, dual, status, polished, rounds, dtype):
 
 
 def _pad_problem(qp: qpmod.QP, warm: qpmod.QPState | None):
-    _, _, n, m = qpmod._one_qp(qp)
+    P, q, A, l, u = qpmod._cast(qp)  # (raises unless qp is one problem)
+    n, m = q.shape[0], l.shape[0]
     if n == 0 or m == 0:
         raise ValueError(f"one QP per call with n, m >= 1, got n = {n}, m = {m}")
-    P, q, A, l, u = qpmod._cast(qp)
     dtype = q.dtype
     x0, z0, y0 = qpmod._warm_arrays(warm, n, m, dtype)
     N, M = kkt.block_size(n), kkt.block_size(m)
