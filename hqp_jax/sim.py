@@ -6,8 +6,9 @@ One control step per physics step (the model's ``timestep``, 1 kHz for the dual 
       → Terms (M, h, J, J̇q̇, frame poses; dynamics.terms_from_mjx_data)
       → τ = controller(terms, params(t), warm start)           (paper eqs. 13–20 / 3–10)
       → ctrl = τ[act_dof] / gear
-      → finish the step (fwd_actuation, fwd_acceleration, constraint solve, sensor_acc,
-        integrator) — exactly the tail of ``mjx.step``, so the trajectory equals
+      → finish the step (fwd_actuation, fwd_acceleration, constraint solve — skipped when no
+        constraint row can act —, sensor_acc, integrator): the tail of ``mjx.step``, so the
+        trajectory equals
         ``terms = smooth_stages(d); ctrl = f(terms); d = mjx.step(d)`` (tested to 1e-9)
         while the kinematics run once per step instead of twice.
 
@@ -210,19 +211,21 @@ def smooth(mx: mjx.Model, d: mjx.Data) -> mjx.Data:
     return mjx.sensor_vel(mx, d)
 
 
-def finish_step(mx: mjx.Model, d: mjx.Data) -> mjx.Data:
+def finish_step(mx: mjx.Model, d: mjx.Data, axis: str | None = None) -> mjx.Data:
     """The rest of ``mjx.step`` after :func:`smooth` with ``d.ctrl`` set.
 
     Mirrors ``mujoco/mjx/_src/forward.py`` (``forward`` after ``sensor_vel``, then the
-    integrator chosen in ``step``), so ``finish_step(smooth(d)) == mjx.step(d)``.
+    integrator chosen in ``step``), so ``finish_step(smooth(d)) == mjx.step(d)``, except that
+    the constraint solver is skipped where it has nothing to do (:func:`constrained_acc`);
+    ``axis``: the name of the ``vmap`` axis this runs under, or ``None`` (see there).
     """
     d = mjx.fwd_actuation(mx, d)
     d = mjx.fwd_acceleration(mx, d)
     if d._impl.efc_J.size == 0:  # static: no constraint rows in this model
         d = d.replace(qacc=d.qacc_smooth)
     else:
-        d = mjx.solve(mx, d)
-        d = mjx.sensor_acc(mx, d)
+        d = constrained_acc(mx, d, axis)
+    d = mjx.sensor_acc(mx, d)
     integrator = mx.opt.integrator
     if integrator == mjx.IntegratorType.EULER:
         return mjx.euler(mx, d)
@@ -231,6 +234,48 @@ def finish_step(mx: mjx.Model, d: mjx.Data) -> mjx.Data:
     if integrator == mjx.IntegratorType.IMPLICITFAST:
         return mjx.implicit(mx, d)
     raise NotImplementedError(f"integrator {integrator} is not supported by MJX")
+
+
+def disengaged(d: mjx.Data) -> jax.Array:
+    """() bool: no constraint row of ``d`` can act — every row has ``J = 0`` and ``aref = 0``.
+
+    MJX keeps a fixed set of rows and zeroes those that are inactive (a joint away from its
+    limit: ``J·active``, ``pos·active``). With ``J = 0`` and ``aref = 0`` every row's
+    ``jar = J q̈ − aref`` is 0 whatever q̈ is, so every row's force is 0 and the constraint
+    solver's problem, ``min_q̈ ½ (q̈ − q̈_smooth)ᵀ M (q̈ − q̈_smooth) + Σ cost(jar)``, has the exact
+    solution ``q̈ = q̈_smooth``. False when any entry is non-finite."""
+    impl = d._impl
+    return jnp.all(impl.efc_J == 0) & jnp.all(impl.efc_aref == 0)
+
+
+def constrained_acc(mx: mjx.Model, d: mjx.Data, axis: str | None = None) -> mjx.Data:
+    """``mjx.solve`` (the constraint forces and ``qacc``), run only when a row can act.
+
+    Where :func:`disengaged` holds, the result is the solver problem's exact solution:
+    ``qacc = qacc_smooth``, ``qfrc_constraint = 0``, ``efc_force = 0`` (``mjx.solve`` reaches
+    the same to its tolerance, after a few iterations of its ``while_loop`` and line search:
+    on a GPU one host round trip per iteration). The decision:
+
+    * ``axis`` ``None``: per instance (``lax.cond``). Unbatched it skips the solver; under a
+      plain ``vmap`` both branches run and each env takes its own (no saving).
+    * ``axis``: the name of the ``vmap`` axis this runs under. The solver runs, for the whole
+      batch, only when some env of the batch has a row that can act; each env still takes
+      its own branch's value, so no env's result depends on another's.
+    """
+    free = disengaged(d)
+    any_engaged = ~free if axis is None else jax.lax.pmax(
+        (~free).astype(jnp.int32), axis) > 0
+
+    def solved(d):
+        s = mjx.solve(mx, d)
+        return s.qacc, s.qfrc_constraint, s._impl.efc_force
+
+    def skipped(d):
+        return d.qacc_smooth, jnp.zeros_like(d.qfrc_constraint), jnp.zeros_like(d._impl.efc_force)
+
+    out = jax.lax.cond(any_engaged, solved, skipped, d)
+    qacc, qfrc, force = jax.tree.map(lambda a, b: jnp.where(free, a, b), skipped(d), out)
+    return d.tree_replace({"qacc": qacc, "qfrc_constraint": qfrc, "_impl.efc_force": force})
 
 
 def controlled_step(ctrl: Controller, mx: mjx.Model, d: mjx.Data, policy):
@@ -254,7 +299,8 @@ def controlled_step(ctrl: Controller, mx: mjx.Model, d: mjx.Data, policy):
     with jax.named_scope("hqp.controller"):
         tau, aux = policy(d_s)
     with jax.named_scope("hqp.physics"):
-        d_next = finish_step(mx, d_s.replace(ctrl=ctrl_from_tau(ctrl, tau)))
+        d_next = finish_step(mx, d_s.replace(ctrl=ctrl_from_tau(ctrl, tau)),
+                             ctrl.config.batch_axis)
     return d_next, d_s, tau, aux
 
 

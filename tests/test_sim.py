@@ -193,6 +193,53 @@ def test_split_step_equals_mjx_step():
     assert 0.07 < q_elbow.max() < 0.1 and q_elbow[-1] < q_elbow.max() - 1e-3, q_elbow
 
 
+@pytest.mark.timeout(200)
+def test_constraint_solver_skipped_only_where_no_row_can_act():
+    """sim.constrained_acc vs mjx.solve, float64. At home no joint is at a limit: every row is
+    zeroed, the skip gives q̈_smooth (the exact minimizer) and mjx.solve agrees to 1e-9. An
+    elbow past its limit engages a row: the solver runs and equals mjx.solve exactly. Batched
+    over the named axis (one engaged env among three), each env gets its own answer, the same
+    as unbatched (1e-12): the batch-wide decision never changes another env's result."""
+    robot = robot_mod.load()
+    mx = dynamics.put_model(robot)
+    elbow = robot.dofs("left_elbow")[0]
+    home = jnp.asarray(robot.home)
+    tau = jnp.zeros(robot.model.nu).at[3].set(5.0)
+
+    def prepared(q):
+        d = sim.smooth(mx, mjx.make_data(mx).replace(qpos=q, qvel=jnp.ones(robot.nv) * 0.1))
+        return mjx.fwd_acceleration(mx, mjx.fwd_actuation(mx, d.replace(ctrl=tau)))
+
+    def both(q):
+        d = prepared(q)
+        ours, ref = sim.constrained_acc(mx, d), mjx.solve(mx, d)
+        return (sim.disengaged(d), ours.qacc, ours.qfrc_constraint, ours._impl.efc_force,
+                ref.qacc, ref.qfrc_constraint, ref._impl.efc_force, d.qacc_smooth)
+
+    run = jax.jit(both)
+    free, qacc, qfrc, force, qacc_ref, qfrc_ref, force_ref, smooth = run(home)
+    assert bool(free)
+    np.testing.assert_array_equal(np.asarray(qacc), np.asarray(smooth))
+    assert not np.any(np.asarray(qfrc)) and not np.any(np.asarray(force))
+    np.testing.assert_allclose(np.asarray(qacc), np.asarray(qacc_ref), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(qfrc_ref), 0.0, atol=1e-9)
+
+    past = home.at[elbow].set(0.2)  # upper limit 0.07 rad
+    free, qacc, qfrc, force, qacc_ref, qfrc_ref, force_ref, _ = run(past)
+    assert not bool(free) and np.abs(np.asarray(qfrc))[elbow] > 1.0
+    for a, b in ((qacc, qacc_ref), (qfrc, qfrc_ref), (force, force_ref)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+    qs = jnp.stack([home, past, home.at[elbow].set(-0.5)])
+    one = jax.jit(lambda q: sim.constrained_acc(mx, prepared(q)).qacc)
+    batched = jax.jit(jax.vmap(lambda q: sim.constrained_acc(mx, prepared(q), sim.BATCH_AXIS).qacc,
+                               axis_name=sim.BATCH_AXIS))
+    for qb in (qs, qs[np.array([0, 2])]):  # with and without an engaged env in the batch
+        out = np.asarray(batched(qb))
+        for i in range(qb.shape[0]):
+            np.testing.assert_allclose(out[i], np.asarray(one(qb[i])), rtol=0, atol=1e-12)
+
+
 def _sweep_cmd(out, *extra):
     return [
         sys.executable, str(ROOT / "scripts" / "gain_sweep.py"), "--quick", "--out", str(out),
