@@ -627,14 +627,15 @@ def _finite(tree) -> jax.Array:
     return jnp.all(jnp.isfinite(jnp.concatenate([jnp.ravel(x).astype(dtype) for x in leaves])))
 
 
-def open_bounds(bounds: Bounds) -> Bounds:
+def open_bounds(bounds: Bounds, xp=jnp) -> Bounds:
     """``bounds`` with every absent limit (``−inf`` below, ``+inf`` above) as ``∓OPEN_BOUND``;
-    NaN and the other infinities are kept (non-finite input)."""
+    NaN and the other infinities are kept (non-finite input). ``xp``: the array module
+    (``numpy`` keeps float64 host arrays float64 when JAX's x64 is off: ``fuzz``'s oracle)."""
     def lo(x):
-        return jnp.where(x == -jnp.inf, -OPEN_BOUND, x)
+        return xp.where(xp.asarray(x) == -xp.inf, -OPEN_BOUND, x)
 
     def hi(x):
-        return jnp.where(x == jnp.inf, OPEN_BOUND, x)
+        return xp.where(xp.asarray(x) == xp.inf, OPEN_BOUND, x)
 
     return bounds._replace(
         tau_min=lo(bounds.tau_min), tau_max=hi(bounds.tau_max),

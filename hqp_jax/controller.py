@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hqp_jax import cascade, precision, tasks
+from hqp_jax.checks import concrete
 from hqp_jax.dynamics import Terms
 from hqp_jax.robot import Robot
 
@@ -51,9 +52,8 @@ class Params(NamedTuple):
 def _check_gain(name: str, value, positive: bool = False, allow_inf: bool = False) -> None:
     """Raise ``ValueError`` unless the concrete ``value`` is >= 0 (> 0 if ``positive``) and
     finite (or +inf if ``allow_inf``) everywhere; a traced value is not checked."""
-    try:
-        a = np.asarray(value, dtype=float)
-    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+    a = concrete(value)
+    if a is None:
         return
     finite = np.isfinite(a) | ((a == np.inf) if allow_inf else False)
     sign = a > 0 if positive else a >= 0

@@ -224,17 +224,7 @@ def all_finite(tree) -> bool:
 def input_finite(terms, params) -> bool:
     """Whether the cascade sees finite input: every entry finite, except an absent limit
     (``−inf`` lower, ``+inf`` upper bound), which means "no limit" (:func:`cascade.open_bounds`)."""
-    bd = params.bounds
-
-    def lo(x):
-        return np.where(np.asarray(x) == -np.inf, 0.0, x)
-
-    def hi(x):
-        return np.where(np.asarray(x) == np.inf, 0.0, x)
-
-    opened = bd._replace(tau_min=lo(bd.tau_min), tau_max=hi(bd.tau_max), qdd_min=lo(bd.qdd_min),
-                         qdd_max=hi(bd.qdd_max), slack_min=tuple(map(lo, bd.slack_min)),
-                         slack_max=tuple(map(hi, bd.slack_max)))
+    opened = cascade.open_bounds(params.bounds, xp=np)
     return all_finite((terms, params._replace(bounds=opened)))
 
 

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from hqp_jax.checks import concrete
 from hqp_jax.math import so3_exp, so3_left_jacobian, so3_log, vee
 from hqp_jax.tasks import FrameTarget
 
@@ -87,7 +88,7 @@ def cubic_spline(
     K, d = y.shape
     if K < 2:
         raise ValueError(f"need at least 2 knots, got {K}")
-    tc = _concrete(t)
+    tc = concrete(t)
     if tc is not None and not (np.all(np.isfinite(tc)) and np.all(np.diff(tc) > 0)):
         raise ValueError(f"t_knots must be finite and strictly increasing, got {tc}")
     dtype = jnp.result_type(t, y)
@@ -110,14 +111,6 @@ def cubic_spline(
     c2 = 0.5 * m[:-1]
     c3 = (m[1:] - m[:-1]) / (6.0 * h[:, None])
     return CubicSpline(t=t, coeffs=jnp.stack([c0, c1, c2, c3], axis=1))
-
-
-def _concrete(x) -> np.ndarray | None:
-    """``x`` as a float numpy array, or ``None`` when it is traced."""
-    try:
-        return np.asarray(x, dtype=float)
-    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
-        return None
 
 
 def evaluate(spline: CubicSpline, t: Array) -> tuple[Array, Array, Array]:
@@ -170,7 +163,7 @@ def min_jerk(x0: Array, x1: Array, duration: Array, t: Array) -> tuple[Array, Ar
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.result_type(float)
     x0, x1 = x0.astype(dtype), x1.astype(dtype)
-    Tc = _concrete(duration)
+    Tc = concrete(duration)
     if Tc is not None and not (np.all(np.isfinite(Tc)) and np.all(Tc > 0)):
         raise ValueError(f"duration must be finite and > 0, got {duration!r}")
     T = jnp.asarray(duration, dtype)
