@@ -580,7 +580,7 @@ def map_chunks(fn, chunk: int):
     MJX's zero-size fields); the padding is dropped from the result."""
 
     def run(mx, inputs, *shared):
-        b = jax.tree.leaves(inputs)[0].shape[0]
+        b = batch_size(inputs)
         n = -(-b // chunk)
         pad = n * chunk - b
 
