@@ -603,13 +603,18 @@ class ReachEnv:
 
 def brax_wrap(env: ReachEnv, episode_length: int | None = None, action_repeat: int = 1,
               randomization_fn=None):
-    """The env batched for Brax's trainers: ``brax.envs.wrappers.training.VmapWrapper(env)``.
+    """The env batched for Brax's trainers: a ``brax.envs.wrappers.training.VmapWrapper(env)``
+    whose ``vmap`` names the env axis ``sim.BATCH_AXIS``.
 
     Pass it as ``wrap_env_fn`` to ``brax.training.agents.ppo.train`` (with ``episode_length =
     env.episode_length``): the env already does what ``EpisodeWrapper`` and
     ``AutoResetWrapper`` would (time limit, episode metrics, auto-reset with a *new* random
     goal, where Brax's ``AutoResetWrapper`` would restart every episode from the same first
-    state). Imports brax (the ``[rl]`` extra) when called.
+    state). With the axis named, a controller built with ``batch_axis=sim.BATCH_AXIS`` runs
+    its warm active set and the interior point only for the envs whose warm step failed
+    (``cascade.CascadeConfig``); under Brax's own unnamed ``vmap`` such a controller cannot
+    run, and one without it computes both branches for every env. Imports brax (the ``[rl]``
+    extra) when called.
 
     Raises:
         ValueError: ``episode_length`` other than the env's, ``action_repeat != 1`` (use
@@ -625,8 +630,19 @@ def brax_wrap(env: ReachEnv, episode_length: int | None = None, action_repeat: i
         raise ValueError("randomization_fn is not supported by hqp_jax.env")
     from brax.envs.wrappers.training import VmapWrapper
 
+    class EnvAxisVmap(VmapWrapper):
+        """``VmapWrapper`` with the env axis named ``sim.BATCH_AXIS``."""
+
+        def reset(self, rng):
+            if self.batch_size is not None:
+                rng = jax.random.split(rng, self.batch_size)
+            return jax.vmap(self.env.reset, axis_name=sim.BATCH_AXIS)(rng)
+
+        def step(self, state, action):
+            return jax.vmap(self.env.step, axis_name=sim.BATCH_AXIS)(state, action)
+
     patch_jax_for_brax()
-    return VmapWrapper(env)
+    return EnvAxisVmap(env)
 
 
 def patch_jax_for_brax() -> bool:

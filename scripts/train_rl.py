@@ -60,7 +60,7 @@ PRESETS = {
         num_envs=8, substeps=10, episode_length=8, chunks=3, iters_per_chunk=2,
         unroll_length=4, batch_size=8, num_minibatches=2, updates_per_batch=2,
         hidden=(32, 32), learning_rate=1e-3, entropy_cost=1e-3, discounting=0.95,
-        cascade="default",
+        cascade="compact",
     ),
     # One GPU: 4096 envs, 50 Hz policy, 1 s episodes (one per env and chunk), 15 chunks of 5
     # iterations (3.1 M policy steps = 61 M controlled physics steps); the "fast" cascade (no
@@ -73,7 +73,7 @@ PRESETS = {
         cascade="fast",
     ),
 }
-CASCADES = ("default", "nowarm", "fast")
+CASCADES = ("compact", "default", "nowarm", "fast")
 COLUMNS = ("chunk", "env_steps", "wall_s", "sps", "episode_return", "episode_length",
            "pos_err_mm", "rot_err_deg", "success", "tau_ratio")
 
@@ -89,9 +89,12 @@ def parse_args(argv=None):
             p.add_argument("--hidden", type=int, nargs="+", help="policy / value layer sizes")
         elif k == "cascade":
             p.add_argument("--cascade", choices=CASCADES,
-                           help="controller solver: default (IPM + warm active set), nowarm "
-                                "(IPM only: under vmap the warm path runs both branches), fast "
-                                "(nowarm, 25 IPM iterations, float32 tolerances)")
+                           help="controller solver: compact (IPM + warm active set, the IPM "
+                                "only for the envs whose warm step failed: batch_axis over "
+                                "brax_wrap's named env axis), default (IPM + warm active set "
+                                "without the named axis: under vmap both branches run for "
+                                "every env), nowarm (IPM only), fast (nowarm, 25 IPM "
+                                "iterations, float32 tolerances)")
         else:
             p.add_argument(f"--{k.replace('_', '-')}", type=type(v), help=f"{k} (preset value "
                            "unless given)")
@@ -132,10 +135,10 @@ def steps_per_iter(cfg: dict) -> int:
 
 
 def make_env(cfg: dict):
-    from hqp_jax import cascade, controller, env, ipm, robot
+    from hqp_jax import cascade, controller, env, ipm, robot, sim
 
     rob = robot.load()
-    kw = {}
+    kw = {"batch_axis": sim.BATCH_AXIS} if cfg["cascade"] == "compact" else {}
     if cfg["cascade"] in ("nowarm", "fast"):
         kw["warm_active_set"] = False
     if cfg["cascade"] == "fast":
