@@ -6,6 +6,17 @@ A functional environment in the Brax / MuJoCo Playground style::
     state = jax.jit(env.reset)(rng)                   # State: obs, reward, done, metrics, info
     state = jax.jit(env.step)(state, action)          # pure; vmap over envs as you like
 
+**Batched, fast.** Build the controller with ``batch_axis=sim.BATCH_AXIS`` and ``vmap`` the env
+with ``axis_name=sim.BATCH_AXIS`` (what :func:`brax_wrap` does): the cascade then runs its
+warm active set and the interior point only for the envs whose warm step failed. Under a plain
+``vmap`` a controller without ``batch_axis`` computes both for every env (5.4× slower on the
+CPU at 8 envs, same tracking: ``docs/results/rl_gpu_probe.py``)::
+
+    ctrl = controller.paper_controller(robot, batch_axis=sim.BATCH_AXIS,
+                                       nullspace_joints=robot.dof_names)
+    env = ReachEnv(ctrl=ctrl)
+    step = jax.jit(jax.vmap(env.step, axis_name=sim.BATCH_AXIS))
+
 The policy decides *what* the hands should do; the HQP cascade (:mod:`hqp_jax.controller`)
 decides the joint torques, every physics step, with the priorities and the torque limits held
 whatever the action is.
@@ -58,7 +69,7 @@ A non-finite state ends the episode with ``− fail_penalty``.
 auto-reset must restore lives in ``pipeline_state`` (:class:`Core`: MJX data, cascade warm
 start, goal, step counter, key). ``info`` carries the Brax episode bookkeeping (``steps``,
 ``truncation``, ``time_out``, ``episode_done``, ``episode_metrics``) so that Brax's PPO can run
-on the env after a plain ``VmapWrapper`` (:func:`brax_wrap`); ``metrics`` holds per-step
+on the env after a ``VmapWrapper`` (:func:`brax_wrap`); ``metrics`` holds per-step
 figures of the transition (tracking error, success, max ``|τ| / τ̄``, simulator clamp, solver
 health).
 
