@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hqp_jax import checkpoint, controller, robot, tasks
+from hqp_jax import checkpoint, controller, robot, sim, tasks
 from hqp_jax import env as env_mod
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -71,6 +71,28 @@ def test_construction_errors():
         env_mod.ReachEnv(ctrl=ctrl, hands=("left_ee",))
     with pytest.raises(TypeError, match="ReachConfig"):
         env_mod.ReachEnv(ctrl=ctrl, config={"substeps": 10})
+
+
+@needs_brax
+@pytest.mark.timeout(60)
+def test_brax_wrap_names_the_env_axis():
+    """brax_wrap's vmap binds sim.BATCH_AXIS (a batch_axis controller's collectives need it),
+    in reset and step: a stand-in env reads its index on the axis and sums over it."""
+
+    class AxisProbe:
+        episode_length = 3
+
+        def reset(self, rng):
+            return jax.lax.axis_index(sim.BATCH_AXIS) + 0 * rng[0]
+
+        def step(self, state, action):
+            return state + jax.lax.psum(action, sim.BATCH_AXIS)
+
+    wrapped = env_mod.brax_wrap(AxisProbe(), episode_length=3)
+    idx = wrapped.reset(jax.random.split(jax.random.PRNGKey(0), 3))
+    np.testing.assert_array_equal(np.asarray(idx), [0, 1, 2])
+    out = wrapped.step(jnp.zeros(3), jnp.asarray([1.0, 2.0, 3.0]))
+    np.testing.assert_array_equal(np.asarray(out), [6.0, 6.0, 6.0])
 
 
 @pytest.mark.timeout(60)
