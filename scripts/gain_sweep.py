@@ -66,6 +66,11 @@ def parse_args(argv=None):
     p.add_argument("--duration", type=float, default=4.0, help="tracking loop duration [s]")
     p.add_argument("--amplitude", type=float, default=0.1, help="tracking loop size [m]")
     p.add_argument("--x64", action="store_true", help="float64 (default float32)")
+    p.add_argument("--native", choices=("auto", "on", "off"), default="auto",
+                   help="solve the levels' warm active-set steps and null spaces with the C++ "
+                        "kernels (hqp_jax.native; CPU only): auto = on a CPU where they build, "
+                        "for rhqp / hqp (not part of the pinned config: same results to "
+                        "round-off)")
     p.add_argument("--json", help="write a JSON summary here")
     p.add_argument("--sleep-after-chunk", type=float, default=0.0, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
@@ -225,6 +230,23 @@ def _edges(v: np.ndarray) -> np.ndarray:
     return np.exp(np.linspace(lv[0], lv[-1] + 1e-9, 13))
 
 
+def native_choice(choice: str, formulation: str, backend: str) -> bool:
+    """Whether the sweep's controller uses the C++ kernels (``--native``): ``on`` needs a CPU,
+    ``auto`` picks them on a CPU where they build for a formulation with a warm active set
+    (the CPU rollout at 64 envs: 6.5 → 9.8 × 10³ env-steps/s on the 2-core dev box)."""
+    if choice == "off":
+        return False
+    if backend != "cpu":
+        if choice == "on":
+            raise SystemExit("error: --native on needs the CPU backend (the kernels are C++)")
+        return False
+    if choice == "on":
+        return True
+    from hqp_jax import native
+
+    return formulation != "osf" and native.available()
+
+
 def read_table(path: pathlib.Path) -> dict:
     with open(path, newline="") as f:
         rows = list(csv.reader(f))
@@ -273,8 +295,11 @@ def main(argv=None) -> int:
     n_run = 0
     if not all(done):
         mx = dynamics.put_model(robot)
+        use_native = native_choice(a.native, a.formulation, jax.default_backend())
         # The interior-point fallback runs only for the envs whose warm active set failed.
-        ctrl = controller.paper_controller(robot, a.formulation, batch_axis=sim.BATCH_AXIS)
+        ctrl = controller.paper_controller(robot, a.formulation, batch_axis=sim.BATCH_AXIS,
+                                           native=use_native)
+        print(f"[gain_sweep] native kernels: {'on' if use_native else 'off'}", file=sys.stderr)
         ref = sim.home_tracking(ctrl, mx, duration=a.duration, amplitude=a.amplitude)
         poses = sim.random_inputs(robot, a.reps, seed=a.seed, qpos_noise=a.noise)
         nf = robot.nf

@@ -87,3 +87,19 @@ def test_gain_sweep_refuses_chunks_of_another_sweep(tmp_path, capsys):
     chunk_file(np.flip(gains, axis=0))
     assert gs.main(["--quick", "--out", str(tmp_path)]) == 2
     assert "holds other combinations" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(120)
+def test_gain_sweep_native_choice():
+    """--native: off never, on only on a CPU (else a usage error), auto on a CPU for the
+    formulations with a warm active set where the kernels build."""
+    from hqp_jax import native
+
+    gs = _script("gain_sweep")
+    assert gs.native_choice("off", "rhqp", "cpu") is False
+    assert gs.native_choice("on", "rhqp", "cpu") is True
+    assert gs.native_choice("auto", "rhqp", "gpu") is False
+    assert gs.native_choice("auto", "osf", "cpu") is False
+    assert gs.native_choice("auto", "hqp", "cpu") is native.available()
+    with pytest.raises(SystemExit, match="needs the CPU"):
+        gs.native_choice("on", "rhqp", "gpu")
