@@ -263,18 +263,19 @@ def constrained_acc(mx: mjx.Model, d: mjx.Data, axis: str | None = None) -> mjx.
       its own branch's value, so no env's result depends on another's.
     """
     free = disengaged(d)
-    any_engaged = ~free if axis is None else jax.lax.pmax(
-        (~free).astype(jnp.int32), axis) > 0
+    skip = (d.qacc_smooth, jnp.zeros_like(d.qfrc_constraint), jnp.zeros_like(d._impl.efc_force))
 
     def solved(d):
         s = mjx.solve(mx, d)
         return s.qacc, s.qfrc_constraint, s._impl.efc_force
 
-    def skipped(d):
-        return d.qacc_smooth, jnp.zeros_like(d.qfrc_constraint), jnp.zeros_like(d._impl.efc_force)
-
-    out = jax.lax.cond(any_engaged, solved, skipped, d)
-    qacc, qfrc, force = jax.tree.map(lambda a, b: jnp.where(free, a, b), skipped(d), out)
+    if axis is None:  # the branch is this instance's own
+        out = jax.lax.cond(free, lambda _: skip, solved, d)
+    else:  # one branch for the batch; each env then takes its own value
+        any_engaged = jax.lax.pmax((~free).astype(jnp.int32), axis) > 0
+        out = jax.lax.cond(any_engaged, solved, lambda _: skip, d)
+        out = jax.tree.map(lambda a, b: jnp.where(free, a, b), skip, out)
+    qacc, qfrc, force = out
     return d.tree_replace({"qacc": qacc, "qfrc_constraint": qfrc, "_impl.efc_force": force})
 
 
