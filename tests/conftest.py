@@ -2,7 +2,8 @@
 
 Also, for the suite's wall time on a 2-core CPU (CI):
 
-* XLA:CPU's LLVM backend at optimization level 0 (``XLA_FLAGS``; a level set there is kept);
+* XLA:CPU's LLVM backend at optimization level 0 and its classic (not MLIR) fusion emitters
+  (``XLA_FLAGS``; a choice made there is kept);
 * the native C++ kernels built into a per-session temporary folder (``HQP_JAX_NATIVE_CACHE``);
 * a persistent JAX compilation cache in a per-session temporary folder (``JAX_*`` variables,
   so the subprocesses the tests start share it too): a computation compiled again — the same
@@ -38,6 +39,12 @@ if "xla_backend_optimization_level" not in os.environ["XLA_FLAGS"]:
     # the optimized build by round-off only, which every tolerance here allows for; timings
     # come from the benchmark scripts, which keep XLA's default level.
     os.environ["XLA_FLAGS"] += " --xla_backend_optimization_level=0"
+if "xla_cpu_use_fusion_emitters" not in os.environ["XLA_FLAGS"]:
+    # The classic elemental emitters instead of XLA:CPU's MLIR fusion emitters, unless
+    # XLA_FLAGS chooses: a cascade step compiles in ~2.7 instead of ~3.9 s, its gradient in
+    # ~3.5 instead of ~5.2 s (-O0, 2-core box), and three of the heaviest tests ran in 94
+    # instead of 111 s. Round-off only, as for the level above.
+    os.environ["XLA_FLAGS"] += " --xla_cpu_use_fusion_emitters=false"
 _OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ
 if _OWN_CACHE:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="hqp_jax_test_cache_")

@@ -192,7 +192,8 @@ def level1_accels(ctrl, terms, params, tau):
 
 
 @pytest.mark.timeout(600)
-@pytest.mark.parametrize("formulation", ["rhqp", "hqp"])
+@pytest.mark.parametrize("formulation", [  # hqp: ~30 s of compiling, in the child pytest
+    "rhqp", pytest.param("hqp", marks=pytest.mark.offload)])
 def test_strict_priority_lower_level_changes_do_not_move_level_1(states, formulation):
     """Changing, adding or removing a lower-priority task leaves level-1 task accelerations
     unchanged to 1e-6 (relative to max(1, |ẍ_1|)) whenever level 1 is feasible."""

@@ -126,6 +126,7 @@ def test_corrected_guess_finds_a_changed_active_set():
     np.testing.assert_allclose(np.asarray(x2), [1.0, 0.5, -1.0], atol=1e-9)
 
 
+@pytest.mark.offload  # ~30 s of compiling: runs in the child pytest (conftest.py)
 @pytest.mark.timeout(300)
 def test_compacted_gradient_equals_plain():
     """Reverse mode through a cold step (where the interior point ran for some envs)."""

@@ -417,6 +417,7 @@ def test_public_names():
     )
 
 
+@pytest.mark.offload  # ~30 s of compiling: runs in the child pytest (conftest.py)
 @pytest.mark.timeout(300)
 def test_active_set_solve_capacity(corpus):
     """``active_set_solve(capacity=k)`` (the held rows gathered into a KKT system of n + k)

@@ -20,6 +20,7 @@ STEPS = 300
 pytestmark = pytest.mark.timeout(600)
 
 
+@pytest.mark.offload  # ~35 s, four compiles: runs in the child pytest (conftest.py)
 def test_realtime_two_stages_match_the_jitted_controller():
     rb = experiments._robot()
     m = rb.model
