@@ -63,14 +63,15 @@ PRESETS = {
         cascade="compact",
     ),
     # One GPU: 4096 envs, 50 Hz policy, 1 s episodes (one per env and chunk), 15 chunks of 5
-    # iterations (3.1 M policy steps = 61 M controlled physics steps); the "fast" cascade (no
-    # warm active-set branch, 25 IPM iterations, float32 tolerances) ran 2.3e5 physics steps/s
-    # inside PPO on an H200.
+    # iterations (3.1 M policy steps = 61 M controlled physics steps). The env alone at 4096
+    # envs on an H100 (docs/results/rl_gpu_probe.py): "compact" 2.8e4 policy steps/s, "fast"
+    # (no warm active-set branch, 25 IPM iterations) 6.5e3, the same tracking; "fast" ran
+    # 2.4e5 physics steps/s inside PPO on an H200 (session 25).
     "gpu": dict(
         num_envs=4096, substeps=20, episode_length=50, chunks=15, iters_per_chunk=5,
         unroll_length=10, batch_size=256, num_minibatches=16, updates_per_batch=4,
         hidden=(128, 128), learning_rate=1e-3, entropy_cost=1e-3, discounting=0.97,
-        cascade="fast",
+        cascade="compact",
     ),
 }
 CASCADES = ("compact", "default", "nowarm", "fast")
