@@ -75,8 +75,10 @@ def test_realtime_two_stages_match_the_jitted_controller():
     assert saturated > 0
     assert rt.info.status == realtime.cascade.OK
     # Same cascade compiled four ways: two stages / one (the same kernels) and the XLA kernels
-    # in the real-time controller / the jitted controller agree to round-off (1e-10 relative).
-    assert worst_one <= 1e-10, worst_one
+    # in the real-time controller / the jitted controller agree to round-off (1e-10 relative;
+    # two stages / one 1e-9: 1.7e-10 measured with XLA:CPU's classic fusion emitters, which
+    # the suite uses, below 1e-10 with the default ones).
+    assert worst_one <= 1e-9, worst_one
     assert worst_xla <= 1e-10, worst_xla
     # The native kernels against the XLA ones: the same subspaces, but the native null space
     # completes its basis by Householder reflections, the XLA one by Gram–Schmidt, so every

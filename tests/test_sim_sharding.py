@@ -72,9 +72,11 @@ SCRIPT = textwrap.dedent(
 @background.job("sharding")
 def _sharding_run(folder):
     env = dict(os.environ)
-    env["XLA_FLAGS"] = (
-        env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
-    ).strip()
+    # XLA:CPU's default (MLIR) fusion emitters, not the classic ones tests/conftest.py picks
+    # for compile time: the bitwise comparison is of the configuration users run (with the
+    # classic emitters the half-batch and full-batch programs differ by 1e-17, round-off).
+    flags = env.get("XLA_FLAGS", "").replace("--xla_cpu_use_fusion_emitters=false", "")
+    env["XLA_FLAGS"] = (flags + " --xla_force_host_platform_device_count=2").strip()
     env["JAX_PLATFORMS"] = "cpu"
     return background.run([sys.executable, "-c", SCRIPT], env=env, cwd=ROOT,
                           capture_output=True, text=True, timeout=380)
