@@ -56,7 +56,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hqp_jax import ipm, kkt, nullspace, precision
+from hqp_jax import checks, ipm, kkt, nullspace, precision
 from hqp_jax import qp as qpsolve
 from hqp_jax.dynamics import Terms
 from hqp_jax.tasks import TaskRows
@@ -113,8 +113,9 @@ class CascadeConfig:
             for the interior point too. With the axis named (``sim``'s batched rollouts vmap
             over ``sim.BATCH_AXIS``), the envs whose certificate failed are gathered and the
             interior point runs only on them, in rounds of ``fallback_capacity`` × batch envs
-            (none when every env certified). Same result per env as without it; needs the
-            axis bound (calling it outside such a ``vmap`` is a trace-time error).
+            (none when every env certified). Same result per env as without it. Where no
+            ``vmap`` of the trace binds the name (a single instance, a plain ``vmap``) the
+            cascade takes the path without it (:func:`hqp_jax.checks.bound_axis`).
         fallback_capacity: envs per interior-point round, as a fraction of the batch (0, 1].
         repair_iters: with ``warm_active_set`` and ``batch_axis``, where a level's warm
             guess is not certified, up to this many primal-dual active-set corrections (drop
@@ -789,7 +790,8 @@ def _hierarchy(config, terms, levels, bounds, state, L, Minv):
     infos, xs, ys = [], [], []
     eq_mask = jnp.asarray(lay.rows_eq)
     eq_rows = tuple(i for i, e in enumerate(lay.rows_eq) if e)
-    batch = _FastPath(config.batch_axis, config.fallback_capacity, config.fallback,
+    batch = _FastPath(checks.bound_axis(config.batch_axis), config.fallback_capacity,
+                      config.fallback,
                       config.repair_iters, config.native, config.held_capacity, config.kkt,
                       config.admm_impl)
     # hqp's dynamics rows are equality rows of level 1 only; below, they join the pins like

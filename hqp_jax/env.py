@@ -6,15 +6,14 @@ A functional environment in the Brax / MuJoCo Playground style::
     state = jax.jit(env.reset)(rng)                   # State: obs, reward, done, metrics, info
     state = jax.jit(env.step)(state, action)          # pure; vmap over envs as you like
 
-**Batched, fast.** Build the controller with ``batch_axis=sim.BATCH_AXIS`` and ``vmap`` the env
-with ``axis_name=sim.BATCH_AXIS`` (what :func:`brax_wrap` does): the cascade then runs its
-warm active set and the interior point only for the envs whose warm step failed. Under a plain
-``vmap`` a controller without ``batch_axis`` computes both for every env (5.4× slower on the
-CPU at 8 envs, same tracking: ``docs/results/rl_gpu_probe.py``)::
+**Batched, fast.** ``vmap`` the env with ``axis_name=sim.BATCH_AXIS`` (what :func:`brax_wrap`
+does) and give it a controller built with ``batch_axis=sim.BATCH_AXIS`` (the default
+controller is): the cascade then runs its warm active set, and the interior point only for the
+envs whose warm step failed. Under a plain ``vmap``, or with a controller without
+``batch_axis``, it computes both for every env: 5.4× slower on the CPU at 8 envs, 4.3× (against
+the ``fast`` setting) on an H100 at 4096, the same tracking (``docs/results/rl_gpu_probe.py``)::
 
-    ctrl = controller.paper_controller(robot, batch_axis=sim.BATCH_AXIS,
-                                       nullspace_joints=robot.dof_names)
-    env = ReachEnv(ctrl=ctrl)
+    env = ReachEnv()                                    # or ReachEnv(ctrl=...) with batch_axis
     step = jax.jit(jax.vmap(env.step, axis_name=sim.BATCH_AXIS))
 
 The policy decides *what* the hands should do; the HQP cascade (:mod:`hqp_jax.controller`)
@@ -264,10 +263,11 @@ class ReachEnv:
 
     Args:
         ctrl: the controller (default ``controller.paper_controller(robot.load(),
-            nullspace_joints=<all joints>)``: level 1 both hands 6-D, level 2 a posture on every
-            joint). Every frame task must be on one of ``hands``; joint tasks get the posture
-            target (home) and gains ``(posture_kp, posture_kv)``. Its ``config`` picks the
-            solver (e.g. ``CascadeConfig(warm_active_set=False)`` on a GPU).
+            nullspace_joints=<all joints>, batch_axis=sim.BATCH_AXIS)``: level 1 both hands
+            6-D, level 2 a posture on every joint; the compacted fallback under a ``vmap``
+            named ``sim.BATCH_AXIS``, the plain path elsewhere). Every frame task must be on
+            one of ``hands``; joint tasks get the posture target (home) and gains
+            ``(posture_kp, posture_kv)``. Its ``config`` picks the solver.
         config: :class:`ReachConfig`.
         hands: task-frame names the policy moves (their order is the action's hand order).
 
@@ -291,7 +291,8 @@ class ReachEnv:
             from hqp_jax import robot as robot_mod
 
             rob = robot_mod.load()
-            ctrl = controller.paper_controller(rob, nullspace_joints=rob.dof_names)
+            ctrl = controller.paper_controller(rob, nullspace_joints=rob.dof_names,
+                                               batch_axis=sim.BATCH_AXIS)
         if not isinstance(ctrl, controller.Controller):
             raise TypeError(f"ctrl must be a Controller, got {type(ctrl).__name__}")
         hands = (self.hands,) if isinstance(self.hands, str) else tuple(self.hands)

@@ -46,7 +46,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from mujoco import mjx
 
-from hqp_jax import cascade, scenarios, tasks
+from hqp_jax import cascade, checks, scenarios, tasks
 from hqp_jax.controller import Controller, Params
 from hqp_jax.dynamics import Terms, terms_from_mjx_data
 from hqp_jax.trace import Trace
@@ -260,8 +260,10 @@ def constrained_acc(mx: mjx.Model, d: mjx.Data, axis: str | None = None) -> mjx.
       plain ``vmap`` both branches run and each env takes its own (no saving).
     * ``axis``: the name of the ``vmap`` axis this runs under. The solver runs, for the whole
       batch, only when some env of the batch has a row that can act; each env still takes
-      its own branch's value, so no env's result depends on another's.
+      its own branch's value, so no env's result depends on another's. A name that no
+      ``vmap`` of the trace binds counts as ``None`` (:func:`hqp_jax.checks.bound_axis`).
     """
+    axis = checks.bound_axis(axis)
     free = disengaged(d)
     skip = (d.qacc_smooth, jnp.zeros_like(d.qfrc_constraint), jnp.zeros_like(d._impl.efc_force))
 

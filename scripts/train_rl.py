@@ -66,7 +66,8 @@ PRESETS = {
     # iterations (3.1 M policy steps = 61 M controlled physics steps). The env alone at 4096
     # envs on an H100 (docs/results/rl_gpu_probe.py): "compact" 2.8e4 policy steps/s, "fast"
     # (no warm active-set branch, 25 IPM iterations) 6.5e3, the same tracking; "fast" ran
-    # 2.4e5 physics steps/s inside PPO on an H200 (session 25).
+    # 2.4e5 physics steps/s inside PPO on an H200 before the float32 fix, "compact" 3.3e5 now
+    # (docs/results/rl_gpu_h200_summary.json, rl_gpu_h200_compact_s29_summary.json).
     "gpu": dict(
         num_envs=4096, substeps=20, episode_length=50, chunks=15, iters_per_chunk=5,
         unroll_length=10, batch_size=256, num_minibatches=16, updates_per_batch=4,

@@ -68,6 +68,28 @@ def plain():
 
 
 @pytest.mark.timeout(300)
+def test_unbound_axis_takes_the_plain_path(plain):
+    """A controller built with ``batch_axis`` where no vmap binds the name — under a plain
+    ``vmap`` and unbatched — traces the plain cascade: the same torques, statuses and
+    fast-path flags bit for bit (and no unbound-axis error)."""
+    ctrl = controller.paper_controller(ROBOT, batch_axis=sim.BATCH_AXIS)
+    f = jax.jit(jax.vmap(ctrl.control))  # no axis_name
+    state = jax.vmap(lambda _: ctrl.init_state())(jnp.arange(B))
+    tau, info, _ = f(TERMS, PARAMS, state)
+    (tau_p, info_p), _ = plain
+    np.testing.assert_array_equal(np.asarray(tau), np.asarray(tau_p))
+    np.testing.assert_array_equal(np.asarray(info.status), np.asarray(info_p.status))
+    for lv, lv_p in zip(info.levels, info_p.levels, strict=True):
+        np.testing.assert_array_equal(np.asarray(lv.fast), np.asarray(lv_p.fast))
+    base = controller.paper_controller(ROBOT)
+    one = lambda c: jax.jit(c.control)(*jax.tree.map(lambda a: a[0], (TERMS, PARAMS)),
+                                       c.init_state())
+    (t1, i1, _), (t0, i0, _) = one(ctrl), one(base)
+    np.testing.assert_array_equal(np.asarray(t1), np.asarray(t0))
+    assert int(i1.status) == int(i0.status)
+
+
+@pytest.mark.timeout(300)
 @pytest.mark.parametrize("capacity", [1 / B, 1.0])
 def test_compacted_equals_plain(plain, capacity):
     ctrl = controller.paper_controller(ROBOT, batch_axis=sim.BATCH_AXIS,

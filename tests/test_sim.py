@@ -199,7 +199,8 @@ def test_constraint_solver_skipped_only_where_no_row_can_act():
     zeroed, the skip gives q̈_smooth (the exact minimizer) and mjx.solve agrees to 1e-9. An
     elbow past its limit engages a row: the solver runs and equals mjx.solve exactly. Batched
     over the named axis (one engaged env among three), each env gets its own answer, the same
-    as unbatched (1e-12): the batch-wide decision never changes another env's result."""
+    as unbatched (1e-12): the batch-wide decision never changes another env's result. The
+    axis name with no vmap binding it takes the unbatched path (bitwise)."""
     robot = robot_mod.load()
     mx = dynamics.put_model(robot)
     elbow = robot.dofs("left_elbow")[0]
@@ -238,6 +239,10 @@ def test_constraint_solver_skipped_only_where_no_row_can_act():
         out = np.asarray(batched(qb))
         for i in range(qb.shape[0]):
             np.testing.assert_allclose(out[i], np.asarray(one(qb[i])), rtol=0, atol=1e-12)
+    # The axis name where no vmap binds it (unbatched): the per-instance path, bit for bit.
+    unbound = jax.jit(lambda q: sim.constrained_acc(mx, prepared(q), sim.BATCH_AXIS).qacc)
+    for q in (home, past):
+        np.testing.assert_array_equal(np.asarray(unbound(q)), np.asarray(one(q)))
 
 
 def _sweep_cmd(out, *extra):

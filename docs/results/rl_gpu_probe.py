@@ -1,5 +1,5 @@
 """Throughput of ``hqp_jax.env.ReachEnv`` per cascade configuration (how
-``rl_gpu_h200_env_throughput.txt`` and ``rl_gpu_h200_env_throughput_s28.txt`` were made;
+``rl_gpu_h200_env_throughput.txt`` and ``rl_gpu_h100_env_throughput_s29.txt`` were made;
 float32, jitted, compile timed apart).
 
 Every env runs 0.4 s of simulated time (``400 / substeps`` policy steps) under the "oracle"
