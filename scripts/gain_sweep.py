@@ -230,23 +230,6 @@ def _edges(v: np.ndarray) -> np.ndarray:
     return np.exp(np.linspace(lv[0], lv[-1] + 1e-9, 13))
 
 
-def native_choice(choice: str, formulation: str, backend: str) -> bool:
-    """Whether the sweep's controller uses the C++ kernels (``--native``): ``on`` needs a CPU,
-    ``auto`` picks them on a CPU where they build for a formulation with a warm active set
-    (the CPU rollout at 64 envs: 6.5 → 9.8 × 10³ env-steps/s on the 2-core dev box)."""
-    if choice == "off":
-        return False
-    if backend != "cpu":
-        if choice == "on":
-            raise SystemExit("error: --native on needs the CPU backend (the kernels are C++)")
-        return False
-    if choice == "on":
-        return True
-    from hqp_jax import native
-
-    return formulation != "osf" and native.available()
-
-
 def read_table(path: pathlib.Path) -> dict:
     with open(path, newline="") as f:
         rows = list(csv.reader(f))
@@ -271,7 +254,7 @@ def main(argv=None) -> int:
         jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
-    from hqp_jax import controller, dynamics, sim
+    from hqp_jax import controller, dynamics, native, sim
     from hqp_jax import robot as robot_mod
 
     gains = combinations(a)
@@ -295,7 +278,10 @@ def main(argv=None) -> int:
     n_run = 0
     if not all(done):
         mx = dynamics.put_model(robot)
-        use_native = native_choice(a.native, a.formulation, jax.default_backend())
+        try:
+            use_native = native.wanted(a.native, a.formulation, jax.default_backend())
+        except ValueError as e:
+            raise SystemExit(f"error: {e}") from None
         # The interior-point fallback runs only for the envs whose warm active set failed.
         ctrl = controller.paper_controller(robot, a.formulation, batch_axis=sim.BATCH_AXIS,
                                            native=use_native)

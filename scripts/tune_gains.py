@@ -73,6 +73,11 @@ def parse_args(argv=None):
     p.add_argument("--sweep", help="a gain_sweep.py --out folder: add its best row")
     p.add_argument("--formulation", default="rhqp", choices=("rhqp", "hqp", "osf"))
     p.add_argument("--x64", action="store_true", help="float64 (default float32)")
+    p.add_argument("--native", choices=("auto", "on", "off"), default="auto",
+                   help="the levels' warm active-set steps and null spaces in the C++ kernels "
+                        "(hqp_jax.native; CPU only; the gradient through their implicit rules): "
+                        "auto = on a CPU where they build, for rhqp / hqp (not part of the "
+                        "pinned config: same results to round-off)")
     p.add_argument("--sleep-after-iter", type=float, default=0.0, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     for k, v in (QUICK if a.quick else FULL).items():
@@ -144,12 +149,17 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     import optax
 
-    from hqp_jax import controller, dynamics, sim, tuning
+    from hqp_jax import controller, dynamics, native, sim, tuning
     from hqp_jax import robot as robot_mod
 
     robot = robot_mod.load()
     mx = dynamics.put_model(robot)
-    ctrl = controller.paper_controller(robot, a.formulation, batch_axis=sim.BATCH_AXIS)
+    try:
+        use_native = native.wanted(a.native, a.formulation, jax.default_backend())
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    ctrl = controller.paper_controller(robot, a.formulation, batch_axis=sim.BATCH_AXIS,
+                                       native=use_native)
     box = tuning.GainBox()
     dt = float(robot.model.opt.timestep)
     duration = a.duration
@@ -157,7 +167,8 @@ def main(argv=None) -> int:
     dev = jax.devices()[0]
     print(f"[tune_gains] {a.iters} iterations x {a.batch} tasks, {a.steps} steps "
           f"({a.steps * dt:.2f} s of {duration:.2f} s loops), "
-          f"{'float64' if a.x64 else 'float32'}, {a.formulation}, {dev.platform}",
+          f"{'float64' if a.x64 else 'float32'}, {a.formulation}, {dev.platform}, native "
+          f"kernels {'on' if use_native else 'off'}",
           file=sys.stderr)
 
     def tasks(n, seed):

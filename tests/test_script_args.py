@@ -90,16 +90,19 @@ def test_gain_sweep_refuses_chunks_of_another_sweep(tmp_path, capsys):
 
 
 @pytest.mark.timeout(120)
-def test_gain_sweep_native_choice():
-    """--native: off never, on only on a CPU (else a usage error), auto on a CPU for the
-    formulations with a warm active set where the kernels build."""
+def test_native_choice_of_the_batched_scripts():
+    """--native (gain_sweep.py, tune_gains.py): off never, on only on a CPU (else an error),
+    auto on a CPU for the formulations with a warm active set where the kernels build."""
     from hqp_jax import native
 
-    gs = _script("gain_sweep")
-    assert gs.native_choice("off", "rhqp", "cpu") is False
-    assert gs.native_choice("on", "rhqp", "cpu") is True
-    assert gs.native_choice("auto", "rhqp", "gpu") is False
-    assert gs.native_choice("auto", "osf", "cpu") is False
-    assert gs.native_choice("auto", "hqp", "cpu") is native.available()
-    with pytest.raises(SystemExit, match="needs the CPU"):
-        gs.native_choice("on", "rhqp", "gpu")
+    assert native.wanted("off", "rhqp", "cpu") is False
+    assert native.wanted("on", "rhqp", "cpu") is True
+    assert native.wanted("auto", "rhqp", "gpu") is False
+    assert native.wanted("auto", "osf", "cpu") is False
+    assert native.wanted("auto", "hqp", "cpu") is native.available()
+    with pytest.raises(ValueError, match="needs the CPU"):
+        native.wanted("on", "rhqp", "gpu")
+    with pytest.raises(ValueError, match="choice must be"):
+        native.wanted("yes", "rhqp", "cpu")
+    for name in ("gain_sweep", "tune_gains"):
+        assert _script(name).parse_args(["--native", "off"]).native == "off"

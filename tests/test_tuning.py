@@ -77,6 +77,9 @@ CONFIGS = {
     "ipm_unrolled": cascade.CascadeConfig(warm_active_set=False),
     "ipm_implicit": cascade.CascadeConfig(warm_active_set=False,
                                           qp=ipm.IPMSettings(grad="implicit")),
+    # The C++ kernels (warm active set, Gram–Schmidt null spaces) as the primal; the fast
+    # path's implicit VJP and the null spaces' derivative rule give the gradient.
+    "native": cascade.CascadeConfig(native=True),
 }
 
 
@@ -99,6 +102,11 @@ def _step_gradient(name):
 
 
 def _check_mode(name):
+    if name == "native":
+        from hqp_jax import native
+
+        if not native.available():
+            pytest.skip("no C++ compiler for the native kernels")
     flat, status, tau, lim, fd = _step_gradient(name)
     assert np.all(np.isfinite(flat)), name
     assert status == cascade.OK, (name, status)
@@ -111,12 +119,13 @@ def _check_mode(name):
 
 
 @pytest.mark.timeout(400)
-@pytest.mark.parametrize("name", ["fast_path", "ipm_implicit"])
+@pytest.mark.parametrize("name", ["fast_path", "ipm_implicit", "native"])
 def test_three_level_cascade_step_gradient_matches_fd(name):
     """A 3-level cascade step with active torque bounds: d loss / d (q, q̇, per-row kp, level-2
     target) — through MJX kinematics, the task rows, every QP and the null-space hand-over —
-    equals central differences (1e-3 rel) on the default warm active-set path and with the
-    interior point's implicit derivative, and the two agree (1e-6 rel). (Unrolled vs implicit
+    equals central differences (1e-3 rel) on the default warm active-set path, with the
+    interior point's implicit derivative and with the native C++ kernels as the primal, and
+    they agree (1e-6 rel). (Unrolled vs implicit
     at the QP level: tests/test_qp.py; through the cascade: the slow test below.)"""
     _check_mode(name)
 

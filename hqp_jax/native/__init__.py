@@ -166,6 +166,29 @@ def available() -> bool:
     return True
 
 
+def wanted(choice: str, formulation: str, backend: str) -> bool:
+    """Whether a batched script's controller should use these kernels
+    (``CascadeConfig(native=...)``), from its ``--native auto|on|off`` flag.
+
+    ``off``: never. ``on``: yes, on the CPU backend only. ``auto``: on a CPU where the kernels
+    build, for the formulations with a warm active set (``rhqp``, ``hqp``; ``osf`` has none).
+    Measured on the 2-core dev box, float32: the gain sweep's rollout at 64 envs 6.5 → 9.8 ×
+    10³ env-steps/s; the tuning gradient (8 envs, 100 steps) 0.84–1.09 → 0.59–0.68 s.
+
+    Raises:
+        ValueError: an unknown ``choice``, or ``on`` with a backend other than ``"cpu"``.
+    """
+    if choice not in ("auto", "on", "off"):
+        raise ValueError(f"choice must be 'auto', 'on' or 'off', got {choice!r}")
+    if choice == "off":
+        return False
+    if backend != "cpu":
+        if choice == "on":
+            raise ValueError("--native on needs the CPU backend (the kernels are C++)")
+        return False
+    return choice == "on" or (formulation != "osf" and available())
+
+
 def _attrs(settings: qpmod.ADMMSettings) -> dict:
     i, f = np.int64, np.float64
     return dict(
