@@ -782,6 +782,22 @@ def random_inputs(
     )
 
 
+def batched_paper_controller(robot, formulation: str = "rhqp", native: str = "auto"):
+    """The paper's controller as the batched scripts build it: the compacted interior-point
+    fallback over ``BATCH_AXIS`` (it runs only for the envs whose warm active set failed) and
+    the C++ kernels per ``native`` (``"auto" | "on" | "off"``, see
+    :func:`hqp_jax.native.wanted`; the default backend decides).
+
+    Raises:
+        ValueError: a bad ``native`` choice, or ``"on"`` off the CPU.
+    """
+    from hqp_jax import controller as controller_mod
+    from hqp_jax import native as native_mod
+
+    use = native_mod.wanted(native, formulation, jax.default_backend())
+    return controller_mod.paper_controller(robot, formulation, batch_axis=BATCH_AXIS, native=use)
+
+
 def home_tracking(
     ctrl: Controller, mx: mjx.Model, qpos: np.ndarray | None = None, **kw
 ) -> scenarios.Tracking:

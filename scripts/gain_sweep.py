@@ -254,7 +254,7 @@ def main(argv=None) -> int:
         jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
-    from hqp_jax import controller, dynamics, native, sim
+    from hqp_jax import dynamics, sim
     from hqp_jax import robot as robot_mod
 
     gains = combinations(a)
@@ -279,13 +279,11 @@ def main(argv=None) -> int:
     if not all(done):
         mx = dynamics.put_model(robot)
         try:
-            use_native = native.wanted(a.native, a.formulation, jax.default_backend())
+            ctrl = sim.batched_paper_controller(robot, a.formulation, a.native)
         except ValueError as e:
             raise SystemExit(f"error: {e}") from None
-        # The interior-point fallback runs only for the envs whose warm active set failed.
-        ctrl = controller.paper_controller(robot, a.formulation, batch_axis=sim.BATCH_AXIS,
-                                           native=use_native)
-        print(f"[gain_sweep] native kernels: {'on' if use_native else 'off'}", file=sys.stderr)
+        print(f"[gain_sweep] native kernels: {'on' if ctrl.config.native else 'off'}",
+              file=sys.stderr)
         ref = sim.home_tracking(ctrl, mx, duration=a.duration, amplitude=a.amplitude)
         poses = sim.random_inputs(robot, a.reps, seed=a.seed, qpos_noise=a.noise)
         nf = robot.nf

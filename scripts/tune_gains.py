@@ -149,17 +149,16 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     import optax
 
-    from hqp_jax import controller, dynamics, native, sim, tuning
+    from hqp_jax import dynamics, sim, tuning
     from hqp_jax import robot as robot_mod
 
     robot = robot_mod.load()
     mx = dynamics.put_model(robot)
     try:
-        use_native = native.wanted(a.native, a.formulation, jax.default_backend())
+        ctrl = sim.batched_paper_controller(robot, a.formulation, a.native)
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
-    ctrl = controller.paper_controller(robot, a.formulation, batch_axis=sim.BATCH_AXIS,
-                                       native=use_native)
+    use_native = ctrl.config.native
     box = tuning.GainBox()
     dt = float(robot.model.opt.timestep)
     duration = a.duration
