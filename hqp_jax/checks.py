@@ -21,11 +21,12 @@ def concrete(x) -> np.ndarray | None:
 
 
 def bound_axis(name: str | None) -> str | None:
-    """``name`` when a ``vmap`` of the current trace binds that axis name, else ``None``.
+    """``name`` when the current trace binds that axis name, else ``None``.
 
     A trace-time question (``jax.lax.axis_size`` raises ``NameError`` for an unbound name):
     lets a controller built for a named batch axis (``CascadeConfig.batch_axis``) run as a
-    single instance or under a plain ``vmap`` too, on its per-instance path.
+    single instance or under a plain ``vmap`` too, on its per-instance path. Any bound name
+    counts, a ``shard_map``/``pmap`` axis too: name the env axis only on the env ``vmap``.
     """
     if name is None:
         return None

@@ -624,9 +624,9 @@ def brax_wrap(env: ReachEnv, episode_length: int | None = None, action_repeat: i
     goal, where Brax's ``AutoResetWrapper`` would restart every episode from the same first
     state). With the axis named, a controller built with ``batch_axis=sim.BATCH_AXIS`` runs
     its warm active set and the interior point only for the envs whose warm step failed
-    (``cascade.CascadeConfig``); under Brax's own unnamed ``vmap`` such a controller cannot
-    run, and one without it computes both branches for every env. Imports brax (the ``[rl]``
-    extra) when called.
+    (``cascade.CascadeConfig``); under Brax's own unnamed ``vmap`` (or with a controller
+    without ``batch_axis``) the cascade computes both branches for every env. Imports brax
+    (the ``[rl]`` extra) when called.
 
     Raises:
         ValueError: ``episode_length`` other than the env's, ``action_repeat != 1`` (use

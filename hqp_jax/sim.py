@@ -612,7 +612,8 @@ def batch_fn(env_fn, chunk: int | None, devices: tuple):
     device (``None``: no chunking), sharded over ``devices`` with ``shard_map`` on the batch
     axis when there are several (the batch must then divide evenly by ``len(devices)``; the
     model and ``shared`` are replicated — place the arguments with :func:`shard_args`).
-    Every env is computed exactly as on one device, so results are identical."""
+    Every env is computed exactly as on one device, so results are identical (bit for bit
+    under XLA:CPU's default fusion emitters; tested)."""
 
     def vfn(mx, inputs, *shared):
         return jax.vmap(lambda e: env_fn(mx, e, *shared), axis_name=BATCH_AXIS)(inputs)

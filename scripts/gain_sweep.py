@@ -332,6 +332,7 @@ def main(argv=None) -> int:
                    results=str(out / "results.csv"), heatmaps=figs)
     if n_run:
         summary["env_steps_per_s_incl_compile"] = n_run * a.chunk * a.reps * a.steps / elapsed
+        summary["native_kernels"] = bool(ctrl.config.native)  # of this call's chunks
     if finite.any():
         b = int(np.argmin(np.where(finite, score, np.inf)))
         best = {c: float(table[c][b]) for c in cols}

@@ -332,6 +332,7 @@ def main(argv=None) -> int:
                      cpu=platform.processor() or platform.machine(),
                      python=platform.python_version(), jax=jax.__version__),
         loss_first=float(loss[0]), loss_last=float(loss[-1]),
+        native_kernels=bool(use_native),  # of this call (a resumed run may differ)
         gradient_compile_s=compile_s,
         gradient_iteration_s_median=float(np.median(secs[secs > 0])) if np.any(secs > 0)
         else None,

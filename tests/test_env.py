@@ -95,6 +95,30 @@ def test_brax_wrap_names_the_env_axis():
     np.testing.assert_array_equal(np.asarray(out), [6.0, 6.0, 6.0])
 
 
+@pytest.mark.timeout(120)
+def test_default_controller_compacts_only_under_the_named_axis():
+    """ReachEnv()'s default controller has ``batch_axis=sim.BATCH_AXIS``. Its step traces a
+    different program from the plain controller's under a vmap with that axis name (the
+    compacted fallback; vmap turns the collectives into ordinary ops, so the programs are
+    compared, not searched), and the very same program under a plain vmap (unbatched:
+    tests/test_compaction.py). Traced, not compiled."""
+    cfg = env_mod.ReachConfig(substeps=2)
+    e = env_mod.ReachEnv(config=cfg)
+    assert e.ctrl.config.batch_axis == sim.BATCH_AXIS
+    rob = e.ctrl.robot
+    plain = env_mod.ReachEnv(ctrl=controller.paper_controller(rob, nullspace_joints=rob.dof_names),
+                             config=cfg)
+    state = jax.vmap(e.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
+    act = jnp.zeros((2, e.action_size))
+
+    def text(env, batching):
+        return str(jax.make_jaxpr(batching(env.step))(state, act))
+
+    named = lambda f: jax.vmap(f, axis_name=sim.BATCH_AXIS)
+    assert text(e, named) != text(plain, named)
+    assert text(e, jax.vmap) == text(plain, jax.vmap)
+
+
 @pytest.mark.timeout(60)
 def test_sizes_known_without_running():
     rob = robot.load()

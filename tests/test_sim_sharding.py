@@ -12,6 +12,7 @@ background job (tests/background.py).
 
 import os
 import pathlib
+import re
 import sys
 import textwrap
 
@@ -75,8 +76,9 @@ def _sharding_run(folder):
     # XLA:CPU's default (MLIR) fusion emitters, not the classic ones tests/conftest.py picks
     # for compile time: the bitwise comparison is of the configuration users run (with the
     # classic emitters the half-batch and full-batch programs differ by 1e-17, round-off).
-    flags = env.get("XLA_FLAGS", "").replace("--xla_cpu_use_fusion_emitters=false", "")
-    env["XLA_FLAGS"] = (flags + " --xla_force_host_platform_device_count=2").strip()
+    flags = re.sub(r"--xla_cpu_use_fusion_emitters(=\S*)?", "", env.get("XLA_FLAGS", ""))
+    env["XLA_FLAGS"] = (flags + " --xla_cpu_use_fusion_emitters=true"
+                        " --xla_force_host_platform_device_count=2").strip()
     env["JAX_PLATFORMS"] = "cpu"
     return background.run([sys.executable, "-c", SCRIPT], env=env, cwd=ROOT,
                           capture_output=True, text=True, timeout=380)

@@ -58,7 +58,7 @@ import numpy as np
 from hqp_jax import qp as qpmod
 
 __all__ = ["NativeBuildError", "active_set_solve", "available", "build", "gram_schmidt",
-           "packed_c", "settings_array", "solve", "solve_packed"]
+           "packed_c", "settings_array", "solve", "solve_packed", "wanted"]
 
 _SOURCES = tuple(Path(__file__).with_name(f) for f in ("admm.cc", "active_set.cc",
                                                         "nullspace.cc"))
