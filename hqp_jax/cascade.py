@@ -791,9 +791,8 @@ def _hierarchy(config, terms, levels, bounds, state, L, Minv):
     eq_mask = jnp.asarray(lay.rows_eq)
     eq_rows = tuple(i for i, e in enumerate(lay.rows_eq) if e)
     batch = _FastPath(checks.bound_axis(config.batch_axis), config.fallback_capacity,
-                      config.fallback,
-                      config.repair_iters, config.native, config.held_capacity, config.kkt,
-                      config.admm_impl)
+                      config.fallback, config.repair_iters, config.native,
+                      config.held_capacity, config.kkt, config.admm_impl)
     # hqp's dynamics rows are equality rows of level 1 only; below, they join the pins like
     # every achieved task value, so their rank in the reduced space is decided by the same
     # null-space threshold as in rhqp. Kept as equality rows there, they became numerically

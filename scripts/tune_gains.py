@@ -158,7 +158,6 @@ def main(argv=None) -> int:
         ctrl = sim.batched_paper_controller(robot, a.formulation, a.native)
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
-    use_native = ctrl.config.native
     box = tuning.GainBox()
     dt = float(robot.model.opt.timestep)
     duration = a.duration
@@ -167,7 +166,7 @@ def main(argv=None) -> int:
     print(f"[tune_gains] {a.iters} iterations x {a.batch} tasks, {a.steps} steps "
           f"({a.steps * dt:.2f} s of {duration:.2f} s loops), "
           f"{'float64' if a.x64 else 'float32'}, {a.formulation}, {dev.platform}, native "
-          f"kernels {'on' if use_native else 'off'}",
+          f"kernels {'on' if ctrl.config.native else 'off'}",
           file=sys.stderr)
 
     def tasks(n, seed):
@@ -332,7 +331,7 @@ def main(argv=None) -> int:
                      cpu=platform.processor() or platform.machine(),
                      python=platform.python_version(), jax=jax.__version__),
         loss_first=float(loss[0]), loss_last=float(loss[-1]),
-        native_kernels=bool(use_native),  # of this call (a resumed run may differ)
+        native_kernels=bool(ctrl.config.native),  # of this call (a resumed run may differ)
         gradient_compile_s=compile_s,
         gradient_iteration_s_median=float(np.median(secs[secs > 0])) if np.any(secs > 0)
         else None,

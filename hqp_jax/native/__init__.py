@@ -184,7 +184,8 @@ def wanted(choice: str, formulation: str, backend: str) -> bool:
         return False
     if backend != "cpu":
         if choice == "on":
-            raise ValueError("--native on needs the CPU backend (the kernels are C++)")
+            raise ValueError(f"native 'on' needs the CPU backend, not {backend!r} (the "
+                             "kernels are C++)")
         return False
     return choice == "on" or (formulation != "osf" and available())
 
