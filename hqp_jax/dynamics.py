@@ -71,14 +71,92 @@ def smooth_stages(mx: mjx.Model, d: mjx.Data) -> mjx.Data:
     """Run the smooth-dynamics stages the controller needs on ``d`` (qpos, qvel set).
 
     kinematics → COM positions → composite rigid body inertia (fills M) → COM velocities
-    (fills ``cdof_dot``) → RNE without acceleration (fills ``qfrc_bias`` = h). No collision,
-    no constraint rows, no actuation.
+    (fills ``cdof_dot``; :func:`com_vel`) → RNE without acceleration (fills ``qfrc_bias`` = h).
+    No collision, no constraint rows, no actuation.
     """
     d = mjx.kinematics(mx, d)
     d = mjx.com_pos(mx, d)
     d = mjx.crb(mx, d)
-    d = mjx.com_vel(mx, d)
+    d = com_vel(mx, d)
     return mjx.rne(mx, d)
+
+
+def com_vel_masks(mx: mjx.Model) -> tuple[np.ndarray, np.ndarray]:
+    """Static masks of :func:`com_vel`, from the body tree (numpy, at trace time).
+
+    Returns ``(A, B)``: ``A`` (nbody, nv), ``A[b, i]`` = dof i moves body b (it belongs to b or
+    to an ancestor); ``B`` (nv, nv), ``B[j, i]`` = dof i is in the twist that dof j's
+    ``cdof_dot`` crosses: dofs of strict ancestors of j's body and of earlier joints of the
+    same body, and for a free joint's rotational dofs the joint's own translational ones (the
+    three dofs of a ball, or a free joint's three rotations, cross the same twist). A free
+    joint sits on a top-level body (MuJoCo requires it), so its translational rows of ``B``
+    are empty and their ``cdof_dot`` is 0, as in ``mj_comVel``.
+    """
+    parent = np.asarray(mx.body_parentid)
+    dof_body = np.asarray(mx.dof_bodyid)
+    dof_jnt = np.asarray(mx.dof_jntid)
+    jnt_type = np.asarray(mx.jnt_type)
+    jnt_dof = np.asarray(mx.jnt_dofadr)
+    nbody = len(parent)
+    anc = np.zeros((nbody, nbody), dtype=bool)  # anc[b, a]: a is b or an ancestor of b
+    for b in range(nbody):
+        a = b
+        while True:
+            anc[b, a] = True
+            if a == 0:
+                break
+            a = int(parent[a])
+    A = anc[:, dof_body]
+    same = dof_body[:, None] == dof_body[None, :]
+    B = (anc[dof_body][:, dof_body] & ~same) | (same & (dof_jnt[None, :] < dof_jnt[:, None]))
+    for j, jt in enumerate(dof_jnt):
+        if jnt_type[jt] == mujoco.mjtJoint.mjJNT_FREE and j >= jnt_dof[jt] + 3:
+            B[j, jnt_dof[jt]:jnt_dof[jt] + 3] = True
+    return A, B
+
+
+def _motion_cross(u: jax.Array, v: jax.Array) -> jax.Array:
+    """Spatial motion cross product ``u ×ₘ v`` of (…, 6) twists (angular, linear)."""
+    ang = jnp.cross(u[..., :3], v[..., :3])
+    lin = jnp.cross(u[..., :3], v[..., 3:]) + jnp.cross(u[..., 3:], v[..., :3])
+    return jnp.concatenate([ang, lin], axis=-1)
+
+
+def com_vel(mx: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """``cvel`` and ``cdof_dot`` (MuJoCo ``mj_comVel``) without a recursion over the tree.
+
+    All twists are in the same COM-based world-oriented frame, so a body's twist is the sum of
+    its ancestors' dof twists, ``cvel_b = Σ_{i moves b} cdof_i q̇_i = (A · (cdof ⊙ q̇))_b``, and
+    ``cdof_dot_j = (B · (cdof ⊙ q̇))_j ×ₘ cdof_j``: the twist accumulated before dof j's joint
+    crossed with its axis (:func:`com_vel_masks`). ``mjx.com_vel`` computes the same by a scan
+    down the tree's depth levels; on a GPU XLA fused those levels into one kernel that
+    recomputes each parent's twist for every use, 108 ns per env-step of the controlled
+    rollout (30 % of the device's busy time; H200, float32, 16 384 envs). Two (nbody | nv) × nv
+    products have no such chain. Equal to ``mjx.com_vel`` to round-off (tests/test_dynamics.py).
+    """
+    A, B = com_vel_masks(mx)
+    dtype = d.qvel.dtype
+    cq = d.cdof * d.qvel[:, None]  # (nv, 6)
+    hi = jax.lax.Precision.HIGHEST
+    cvel = jnp.matmul(jnp.asarray(A, dtype), cq, precision=hi)
+    before = jnp.matmul(jnp.asarray(B, dtype), cq, precision=hi)
+    return d.replace(cvel=cvel, cdof_dot=_motion_cross(before, d.cdof))
+
+
+def fwd_velocity(mx: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """``mjx.fwd_velocity`` with :func:`com_vel` in place of ``mjx.com_vel``.
+
+    Mirrors ``mujoco/mjx/_src/forward.py``: actuator and tendon velocities, COM velocities,
+    passive forces, RNE bias, tendon bias.
+    """
+    d = d.tree_replace({
+        "_impl.actuator_velocity": d._impl.actuator_moment @ d.qvel,
+        "_impl.ten_velocity": d._impl.ten_J @ d.qvel,
+    })
+    d = com_vel(mx, d)
+    d = mjx.passive(mx, d)
+    d = mjx.rne(mx, d)
+    return mjx.tendon_bias(mx, d)
 
 
 def _frame_masks(robot: Robot) -> np.ndarray:

@@ -48,7 +48,7 @@ from mujoco import mjx
 
 from hqp_jax import cascade, checks, scenarios, tasks
 from hqp_jax.controller import Controller, Params
-from hqp_jax.dynamics import Terms, terms_from_mjx_data
+from hqp_jax.dynamics import Terms, fwd_velocity, terms_from_mjx_data
 from hqp_jax.trace import Trace
 
 # Per-step quantities a rollout can record (shapes per env, T = steps):
@@ -203,11 +203,13 @@ def smooth(mx: mjx.Model, d: mjx.Data) -> mjx.Data:
 
     Fills everything :func:`hqp_jax.dynamics.terms_from_mjx_data` reads (kinematics, COM,
     CRB inertia, ``cdof_dot``, ``qfrc_bias``) plus what the rest of the step needs
-    (constraint rows, passive forces, sensors). ``ctrl`` is not read.
+    (constraint rows, passive forces, sensors). ``ctrl`` is not read. The velocity stage is
+    :func:`hqp_jax.dynamics.fwd_velocity` (``mjx.fwd_velocity`` with the COM velocities
+    computed without a tree recursion), equal to MJX's to round-off.
     """
     d = mjx.fwd_position(mx, d)
     d = mjx.sensor_pos(mx, d)
-    d = mjx.fwd_velocity(mx, d)
+    d = fwd_velocity(mx, d)
     return mjx.sensor_vel(mx, d)
 
 

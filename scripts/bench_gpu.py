@@ -268,7 +268,8 @@ def idle_gaps(evs: list, top: int = 12) -> dict:
 
 
 def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
-                     untraced_s: float | None = None, depth: int = 6) -> dict:
+                     untraced_s: float | None = None, depth: int = 6,
+                     top_ops: int = 60) -> dict:
     """Device time of one ``run()`` by named scope, from a ``jax.profiler`` trace.
 
     Every kernel the device executed (GPU: the events on the ``/device:GPU:*`` planes' stream
@@ -277,7 +278,8 @@ def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
     ``hlo_op`` (the cuBLAS / cuSOLVER kernels a custom call launches) are counted under
     ``(library kernels: no hlo_op)``, by kernel name in ``library_top``. Returns per scope the
     summed kernel time [ns], the same per env-step and the kernel launches per time step; plus
-    the busy time (the union of the kernels' intervals) and the run's wall time, so that idle
+    ``top_ops``, the ``top_ops`` HLO ops (kernels) with the most device time, each with its
+    scope; the busy time (the union of the kernels' intervals) and the run's wall time, so that idle
     gaps (launch latency, host work) show as their difference; on a GPU ``idle`` (one
     :func:`idle_gaps` per device) says where those gaps are, and ``command_buffer_span_ns`` /
     ``command_buffer_kernels_ns`` (:func:`command_buffer_cover`) whether the graphs' kernels
@@ -311,7 +313,7 @@ def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
     path = max(found, key=os.path.getmtime)
     pd = ProfileData.from_file(path)
     gpu = [pl for pl in pd.planes if pl.name.startswith("/device:GPU")]
-    by, unmatched, library, busy = {}, {}, {}, 0.0
+    by, unmatched, library, per_op, busy = {}, {}, {}, {}, 0.0
     gaps, cb_span, cb_inner = [], 0.0, 0.0
     for pl in gpu or [pl for pl in pd.planes if pl.name.startswith("/host:CPU")]:
         plane_ivs = []  # GPU busy: the union over the plane's stream lines
@@ -341,6 +343,8 @@ def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
                     unmatched[op] = unmatched.get(op, 0) + t_self
                 t, n = by.get(key, (0.0, 0))
                 by[key] = (t + t_self, n + 1)
+                t, n, _ = per_op.get(op, (0.0, 0, key))
+                per_op[op] = (t + t_self, n + 1, key)
         busy += interval_union(plane_ivs) if gpu else 0.0  # GPU: per device, over its streams
         if gpu:  # over the plane's lines: a graph's kernels may run on other streams
             span, inner = command_buffer_cover(keyed)
@@ -355,6 +359,10 @@ def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
                 wall_ns_per_env_step=1e9 * wall / n_env_steps, by_scope=rows,
                 unmatched_ns=sum(unmatched.values()),
                 unmatched_top=sorted(unmatched.items(), key=lambda kv: -kv[1])[:10],
+                top_ops=[dict(op=op, scope=key, ns_per_env_step=t / n_env_steps,
+                              launches_per_step=n / steps)
+                         for op, (t, n, key) in sorted(per_op.items(),
+                                                        key=lambda kv: -kv[1][0])[:top_ops]],
                 library_top=sorted(library.items(), key=lambda kv: -kv[1])[:10],
                 command_buffer_span_ns=cb_span, command_buffer_kernels_ns=cb_inner,
                 idle=gaps)

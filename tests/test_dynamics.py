@@ -130,3 +130,52 @@ def test_robot_errors(tmp_path):
     )
     with pytest.raises(ValueError, match="without a torque actuator"):
         robot.load(xml, frames=("s",))
+
+
+# a tree with every joint type: free root, a ball, a body with two joints (hinge + slide)
+TREE_XML = """<mujoco><worldbody><body><freejoint/><geom size=".1"/>
+<body pos="0 0 .3"><joint type="ball"/><geom size=".1"/>
+<body pos="0 .2 0"><joint type="hinge" axis="1 0 0"/><joint type="slide" axis="0 1 0"/>
+<geom size=".05"/></body></body>
+<body pos=".3 0 0"><joint type="hinge" axis="0 1 0"/><geom size=".1"/></body></body>
+</worldbody></mujoco>"""
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("which", ["dual_arm", "all_joint_types"])
+def test_com_vel_matches_mjx_and_c_mujoco(which):
+    """``dynamics.com_vel`` (no tree recursion) equals ``mjx.com_vel`` and C ``mj_comVel``.
+
+    float64, absolute, scaled by max(1, |value|), 1e-12, on 8 random states each: the dual
+    arm (hinges, one slide) and a tree with a free joint, a ball and a two-joint body, where
+    the masks' special cases (free-joint translation rows 0, a ball's three dofs crossing the
+    same twist, earlier joints of the same body) all act.
+    """
+    from mujoco import mjx
+
+    m = ROBOT.model if which == "dual_arm" else mujoco.MjModel.from_xml_string(TREE_XML)
+    mx = mjx.put_model(m)
+    rng = np.random.default_rng(3)
+
+    def stages(cv):
+        def f(dx):
+            return cv(mx, mjx.com_pos(mx, mjx.kinematics(mx, dx)))
+        return jax.jit(f)
+
+    ours, ref = stages(dynamics.com_vel), stages(mjx.com_vel)
+    d = mujoco.MjData(m)
+    for _ in range(8):
+        d.qpos[:] = m.qpos0 + 0.5 * rng.standard_normal(m.nq)
+        mujoco.mj_normalizeQuat(m, d.qpos)
+        d.qvel[:] = 1.5 * rng.standard_normal(m.nv)
+        dx = mjx.make_data(mx).replace(qpos=jnp.asarray(d.qpos), qvel=jnp.asarray(d.qvel))
+        a, b = ours(dx), ref(dx)
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_comVel(m, d)
+        for name in ("cvel", "cdof_dot"):
+            got = np.asarray(getattr(a, name))
+            for want in (np.asarray(getattr(b, name)), getattr(d, name)):
+                scale = max(1.0, np.max(np.abs(want)))
+                assert np.max(np.abs(got - want)) <= 1e-12 * scale, (name, which)
+    assert np.any(np.asarray(a.cdof_dot) != 0)  # the comparison is not of zeros
