@@ -146,9 +146,14 @@ def com_vel(mx: mjx.Model, d: mjx.Data) -> mjx.Data:
 def fwd_velocity(mx: mjx.Model, d: mjx.Data) -> mjx.Data:
     """``mjx.fwd_velocity`` with :func:`com_vel` in place of ``mjx.com_vel``.
 
-    Mirrors ``mujoco/mjx/_src/forward.py``: actuator and tendon velocities, COM velocities,
-    passive forces, RNE bias, tendon bias.
+    Mirrors ``mujoco/mjx/_src/forward.py`` (MJX's JAX backend): actuator and tendon velocities,
+    COM velocities, passive forces, RNE bias, tendon bias. It reads two private fields of that
+    backend's data, so an MJX version that changes the stage shows in ``tests/test_sim.py``,
+    which checks ``sim.finish_step(sim.smooth(d))`` against ``mjx.step``. The masks of
+    :func:`com_vel` are dense, (nbody + nv) × nv: fine for robot-sized trees.
     """
+    if not hasattr(d._impl, "actuator_moment"):
+        raise ValueError("dynamics.fwd_velocity needs MJX's JAX backend (mjx.put_model(m))")
     d = d.tree_replace({
         "_impl.actuator_velocity": d._impl.actuator_moment @ d.qvel,
         "_impl.ten_velocity": d._impl.ten_J @ d.qvel,

@@ -278,8 +278,10 @@ def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
     ``hlo_op`` (the cuBLAS / cuSOLVER kernels a custom call launches) are counted under
     ``(library kernels: no hlo_op)``, by kernel name in ``library_top``. Returns per scope the
     summed kernel time [ns], the same per env-step and the kernel launches per time step; plus
-    ``top_ops``, the ``top_ops`` HLO ops (kernels) with the most device time, each with its
-    scope; the busy time (the union of the kernels' intervals) and the run's wall time, so that idle
+    ``top_ops``, the ``top_ops`` HLO ops with the most device time (an op's launches summed;
+    ops keyed by name, so same-named ops of other executables or devices in the trace add up;
+    library kernels as the one ``(library kernels: no hlo_op)`` entry), each with its scope;
+    the busy time (the union of the kernels' intervals) and the run's wall time, so that idle
     gaps (launch latency, host work) show as their difference; on a GPU ``idle`` (one
     :func:`idle_gaps` per device) says where those gaps are, and ``command_buffer_span_ns`` /
     ``command_buffer_kernels_ns`` (:func:`command_buffer_cover`) whether the graphs' kernels

@@ -83,6 +83,10 @@ def test_kernel_breakdown_attributes_time_to_scopes(tmp_path):
     assert by["hqp.heavy"]["ns"] > by["hqp.light"]["ns"] > 0
     assert by["hqp.heavy"]["launches_per_step"] >= 1
     assert br["busy_ns"] >= by["hqp.heavy"]["ns"] and br["wall_s"] > 0
+    top = br["top_ops"]  # per HLO op, most device time first, each with its scope
+    assert top and top[0]["scope"] == "hqp.heavy"
+    assert [o["ns_per_env_step"] for o in top] == sorted(
+        (o["ns_per_env_step"] for o in top), reverse=True)
 
 
 def test_predict_largest_doubles_along_the_measured_memory_line():

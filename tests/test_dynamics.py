@@ -146,10 +146,10 @@ TREE_XML = """<mujoco><worldbody><body><freejoint/><geom size=".1"/>
 def test_com_vel_matches_mjx_and_c_mujoco(which):
     """``dynamics.com_vel`` (no tree recursion) equals ``mjx.com_vel`` and C ``mj_comVel``.
 
-    float64, absolute, scaled by max(1, |value|), 1e-12, on 8 random states each: the dual
-    arm (hinges, one slide) and a tree with a free joint, a ball and a two-joint body, where
-    the masks' special cases (free-joint translation rows 0, a ball's three dofs crossing the
-    same twist, earlier joints of the same body) all act.
+    float64, absolute, scaled by max(1, max |value|) per array, 1e-12, on 8 random states
+    each: the dual arm (hinges, one slide) and a tree with a free joint, a ball and a
+    two-joint body, where the masks' special cases (free-joint translation rows 0, a ball's
+    three dofs crossing the same twist, earlier joints of the same body) all act.
     """
     from mujoco import mjx
 
@@ -176,6 +176,6 @@ def test_com_vel_matches_mjx_and_c_mujoco(which):
         for name in ("cvel", "cdof_dot"):
             got = np.asarray(getattr(a, name))
             for want in (np.asarray(getattr(b, name)), getattr(d, name)):
-                scale = max(1.0, np.max(np.abs(want)))
+                scale = max(1.0, np.max(np.abs(want)))  # one scale per array
                 assert np.max(np.abs(got - want)) <= 1e-12 * scale, (name, which)
-    assert np.any(np.asarray(a.cdof_dot) != 0)  # the comparison is not of zeros
+        assert np.any(np.asarray(a.cdof_dot) != 0)  # the comparison is not of zeros
