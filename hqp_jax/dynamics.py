@@ -81,6 +81,19 @@ def smooth_stages(mx: mjx.Model, d: mjx.Data) -> mjx.Data:
     return mjx.rne(mx, d)
 
 
+def _moving_dofs(parent: np.ndarray, dof_body: np.ndarray) -> np.ndarray:
+    """(nbody, nv) bool: dof i moves body b (it belongs to b or to an ancestor of b).
+
+    MuJoCo numbers every body after its parent, so one pass down the body list builds the
+    ancestor sets.
+    """
+    nbody = len(parent)
+    anc = np.eye(nbody, dtype=bool)  # anc[b, a]: a is b or an ancestor of b
+    for b in range(1, nbody):
+        anc[b] |= anc[int(parent[b])]
+    return anc[:, np.asarray(dof_body)]
+
+
 def com_vel_masks(mx: mjx.Model) -> tuple[np.ndarray, np.ndarray]:
     """Static masks of :func:`com_vel`, from the body tree (numpy, at trace time).
 
@@ -92,23 +105,13 @@ def com_vel_masks(mx: mjx.Model) -> tuple[np.ndarray, np.ndarray]:
     joint sits on a top-level body (MuJoCo requires it), so its translational rows of ``B``
     are empty and their ``cdof_dot`` is 0, as in ``mj_comVel``.
     """
-    parent = np.asarray(mx.body_parentid)
     dof_body = np.asarray(mx.dof_bodyid)
     dof_jnt = np.asarray(mx.dof_jntid)
     jnt_type = np.asarray(mx.jnt_type)
     jnt_dof = np.asarray(mx.jnt_dofadr)
-    nbody = len(parent)
-    anc = np.zeros((nbody, nbody), dtype=bool)  # anc[b, a]: a is b or an ancestor of b
-    for b in range(nbody):
-        a = b
-        while True:
-            anc[b, a] = True
-            if a == 0:
-                break
-            a = int(parent[a])
-    A = anc[:, dof_body]
+    A = _moving_dofs(np.asarray(mx.body_parentid), dof_body)
     same = dof_body[:, None] == dof_body[None, :]
-    B = (anc[dof_body][:, dof_body] & ~same) | (same & (dof_jnt[None, :] < dof_jnt[:, None]))
+    B = (A[dof_body] & ~same) | (same & (dof_jnt[None, :] < dof_jnt[:, None]))
     for j, jt in enumerate(dof_jnt):
         if jnt_type[jt] == mujoco.mjtJoint.mjJNT_FREE and j >= jnt_dof[jt] + 3:
             B[j, jnt_dof[jt]:jnt_dof[jt] + 3] = True
@@ -167,15 +170,7 @@ def fwd_velocity(mx: mjx.Model, d: mjx.Data) -> mjx.Data:
 def _frame_masks(robot: Robot) -> np.ndarray:
     """(nf, nv) bool: dofs that move each task frame (static, from the body tree)."""
     m = robot.model
-    masks = np.zeros((robot.nf, m.nv), dtype=bool)
-    for f, body in enumerate(robot.frame_bodies):
-        chain = set()
-        b = int(body)
-        while b > 0:
-            chain.add(b)
-            b = int(m.body_parentid[b])
-        masks[f] = [int(m.dof_bodyid[i]) in chain for i in range(m.nv)]
-    return masks
+    return _moving_dofs(m.body_parentid, m.dof_bodyid)[np.asarray(robot.frame_bodies)]
 
 
 @precision.highest

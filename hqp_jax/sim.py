@@ -47,7 +47,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from mujoco import mjx
 
 from hqp_jax import cascade, checks, scenarios, tasks
-from hqp_jax.controller import Controller, Params
+from hqp_jax import native as native_kernels
+from hqp_jax.controller import Controller, Params, paper_controller
 from hqp_jax.dynamics import Terms, fwd_velocity, terms_from_mjx_data
 from hqp_jax.trace import Trace
 
@@ -794,11 +795,8 @@ def batched_paper_controller(robot, formulation: str = "rhqp", native: str = "au
     Raises:
         ValueError: a bad ``native`` choice, or ``"on"`` off the CPU.
     """
-    from hqp_jax import controller as controller_mod
-    from hqp_jax import native as native_mod
-
-    use = native_mod.wanted(native, formulation, jax.default_backend())
-    return controller_mod.paper_controller(robot, formulation, batch_axis=BATCH_AXIS, native=use)
+    use = native_kernels.wanted(native, formulation, jax.default_backend())
+    return paper_controller(robot, formulation, batch_axis=BATCH_AXIS, native=use)
 
 
 def home_tracking(
