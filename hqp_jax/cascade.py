@@ -163,6 +163,12 @@ class CascadeConfig:
             a GPU, its plain-JAX form elsewhere; implicit gradients) or ``"auto"`` (default:
             the kernel on a GPU where the settings ask for implicit gradients, ``"xla"``
             otherwise, so an unrolled derivative stays unrolled).
+        skip_pinned: under ``batch_axis``, skip a level below the first (its reduction and
+            QP, for the whole batch) on control steps where no env has a free direction left
+            for it (``LevelInfo.n_free = 0`` everywhere), and give each such env the level's
+            exact solution, which the solve would return too: nothing changes, the higher
+            levels' x, no multiplier (fast-path levels only; :func:`_unless_pinned`). With
+            the paper's joint-damping level 2 the regularization is pinned on every step.
         rank_tol: threshold on the squared singular values of the row-normalized pinned rows
             (eigh: eigenvalues of their Gram matrix relative to max(1, the largest);
             Gram–Schmidt: the pivot residuals²) below which a direction counts as free.
@@ -196,6 +202,7 @@ class CascadeConfig:
     kkt: str = "auto"
     null_space: str = "auto"
     admm_impl: str = "auto"
+    skip_pinned: bool = True
     rank_tol: float = 1e-13
     freeze_tol: float = 1e-7
     active_tol: float = 1e-6
@@ -226,6 +233,8 @@ class CascadeConfig:
         if not (isinstance(self.repair_iters, int) and not isinstance(self.repair_iters, bool)
                 and self.repair_iters >= 0):
             raise ValueError(f"repair_iters must be an int >= 0, got {self.repair_iters!r}")
+        if not isinstance(self.skip_pinned, bool):
+            raise TypeError(f"skip_pinned must be a bool, got {self.skip_pinned!r}")
         if not isinstance(self.native, bool):
             raise TypeError(f"native must be a bool, got {self.native!r}")
         if self.held_capacity is not None and not (
@@ -816,9 +825,11 @@ def _hierarchy(config, terms, levels, bounds, state, L, Minv):
         R = jnp.concatenate(pins) if pins else jnp.zeros((0, lay.n_x), x.dtype)
         with jax.named_scope(f"hqp.level{k + 1}"):
             Z, n_free, basis = _null_basis(config, R, lay.n_x, basis)
-            x, sol = _reduced_solve(
-                G.T @ G, -G.T @ c, C, lo, hi, x, Z, state.x[k], state.y[k], config.qp,
-                eq_rows if k == 0 else (), config.warm_active_set, batch)
+            x, sol = _unless_pinned(
+                config, config.qp, batch, n_free, x, C.shape[0], k == 0,
+                lambda x0, Z=Z, G=G, c=c, C=C, lo=lo, hi=hi, k=k: _reduced_solve(
+                    G.T @ G, -G.T @ c, C, lo, hi, x0, Z, state.x[k], state.y[k], config.qp,
+                    eq_rows if k == 0 else (), config.warm_active_set, batch))
         frozen = _frozen(config, sol.y, C @ x, lo, hi, eqk)
         if k == 0 and eq_rows:
             pins.append(C * eq_mask[:, None])  # zero rows are ignored by null_basis
@@ -831,13 +842,48 @@ def _hierarchy(config, terms, levels, bounds, state, L, Minv):
     reg_settings = config.reg_qp or config.qp
     with jax.named_scope("hqp.regularization"):
         Z, n_free, _ = _null_basis(config, R, lay.n_x, basis)
-        x, sol = _reduced_solve(lay.reg_P, lay.reg_q, C, lo, hi, x, Z, state.x[-1],
-                                state.y[-1], reg_settings, (), config.warm_active_set, batch)
+        x, sol = _unless_pinned(
+            config, reg_settings, batch, n_free, x, C.shape[0], False,
+            lambda x0: _reduced_solve(lay.reg_P, lay.reg_q, C, lo, hi, x0, Z, state.x[-1],
+                                      state.y[-1], reg_settings, (), config.warm_active_set,
+                                      batch))
     frozen = _frozen(config, sol.y, C @ x, lo, hi, eq_mask)
     infos.append(_info(sol, frozen, n_free, _fast_path(config, reg_settings)))
     xs.append(x)
     ys.append(sol.y)
     return lay.tau(x), tuple(infos), CascadeState(x=tuple(xs), y=tuple(ys))
+
+
+def _unless_pinned(config, settings, batch, n_free, x0, m, first, solve):
+    """``solve(x0)`` → ``(x, sol)`` of a level, skipped for the whole batch where no env of
+    it has a free direction left.
+
+    A level whose null space is empty (``n_free = 0``: ``Z = 0`` exactly, every bound row
+    numerically zero on it and dropped) has the exact solution ``x = x0``, ``z = 0``, no
+    multiplier, residuals 0, and its warm active set (nothing held) certifies it; that is what
+    :func:`_reduced_solve` computes for it, at the cost of a whole level (on the GPU with the
+    paper's joint-damping level 2, the regularization below it is pinned on every step). Under
+    the named batch axis the level's reduction and solve run, for the whole batch, only when
+    some env has ``n_free > 0`` (one decision per control step, as
+    :func:`hqp_jax.sim.constrained_acc` decides for MJX's constraint solver); a pinned env
+    takes that exact solution whichever branch ran, so no env's result depends on another's.
+    Only on the fast path (the only one whose pinned solution is this exact point with
+    ``LevelInfo.fast`` set), without a bound axis (a single instance, a plain ``vmap``:
+    there the conditional would be a select or cost more than it saves on a CPU), and
+    for level 1 (no pins, ``n_free = n_x``) the level always runs
+    (``CascadeConfig.skip_pinned`` off: always)."""
+    if (first or batch.axis is None or not config.skip_pinned
+            or not _fast_path(config, settings)):
+        return solve(x0)
+    dtype = x0.dtype
+    zero = jnp.zeros((), dtype)
+    pinned = (x0, qpsolve.QPSolution(
+        x=jnp.zeros_like(x0), z=jnp.zeros(m, dtype), y=jnp.zeros(m, dtype), prim_res=zero,
+        dual_res=zero, status=jnp.asarray(qpsolve.SOLVED, jnp.int32),
+        polished=jnp.asarray(True)))
+    any_free = jax.lax.pmax((n_free > 0).astype(jnp.int32), batch.axis) > 0
+    out = jax.lax.cond(any_free, solve, lambda x0: pinned, x0)
+    return jax.tree.map(lambda p, o: jnp.where(n_free > 0, o, p), pinned, out)
 
 
 def _frozen(config, y, Cx, lo, hi, eq):

@@ -333,6 +333,12 @@ def _gram_schmidt(Rn: jax.Array, n: int, rank_tol: float, init=None, r: int | No
     return Z, free, Q, kept
 
 
+def _num_warps(rows: int, cols: int) -> int:
+    """Triton warps per program of the Gram–Schmidt kernel: ~32 values of the (rows, cols)
+    row block per thread."""
+    return max(1, min(8, rows * cols // 1024))
+
+
 def gram_schmidt_pallas(Rn: jax.Array, rank_tol: float, interpret: bool = False, init=None):
     """:func:`gram_schmidt` as one Pallas kernel (one program per env under ``vmap``)."""
     from jax.experimental import pallas as pl
@@ -346,9 +352,7 @@ def gram_schmidt_pallas(Rn: jax.Array, rank_tol: float, interpret: bool = False,
     if not interpret:
         from jax.experimental.pallas import triton as plt
 
-        # ~32 values of the row block per thread
-        warps = max(1, min(8, Rp * N // 1024))
-        params = dict(compiler_params=plt.CompilerParams(num_warps=warps))
+        params = dict(compiler_params=plt.CompilerParams(num_warps=_num_warps(Rp, N)))
     if init is None:
         def kernel(r_ref, z_ref, f_ref, q_ref, k_ref):
             z_ref[...], f_ref[...], q_ref[...], k_ref[...] = _gram_schmidt(

@@ -1,0 +1,118 @@
+"""Levels with no free direction left are skipped under the batch axis (``skip_pinned``), float64.
+
+Oracle: the same cascade with ``skip_pinned=False``, which always reduces and solves every
+level. A pinned level's exact solution (the higher levels' x, no multiplier, residuals 0,
+certified) is what the solve returns for it too, so torques, diagnostics and warm starts must
+be equal bit for bit, whether the whole batch skipped the level or only some envs were pinned.
+"""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from hqp_jax import cascade, controller, dynamics, robot, sim, tasks
+
+ROBOT = robot.load()
+NV = ROBOT.nv
+B = 6
+
+
+def _terms(seed):
+    rng = np.random.default_rng(seed)
+    m = ROBOT.model
+    d = mujoco.MjData(m)
+    out = []
+    for _ in range(B):
+        d.qpos[:] = np.clip(ROBOT.home + rng.normal(scale=0.3, size=m.nq), m.jnt_range[:, 0],
+                            m.jnt_range[:, 1])
+        d.qvel[:] = rng.normal(scale=0.3, size=m.nv)
+        out.append(jax.tree.map(np.copy, dynamics.mujoco_terms(ROBOT, d)))
+    return jax.tree.map(lambda *a: jnp.asarray(np.stack(a)), *out)
+
+
+def _problem(seed, free_envs=()):
+    """A batch of cascades: level 1 the two hands' 12 rows, level 2 a joint-space task on every
+    joint (full rank: the regularization is pinned), except in ``free_envs``, whose level 2
+    keeps only its first joint (zero rows: 12 + 1 pins, the regularization keeps two free
+    directions)."""
+    rng = np.random.default_rng(seed + 100)
+    terms = _terms(seed)
+    J = terms.J.reshape(B, -1, NV)[:, :12]
+    A2 = np.tile(np.eye(NV), (B, 1, 1))
+    for e in free_envs:
+        A2[e, 1:] = 0.0
+    levels = (tasks.TaskRows(J, jnp.asarray(rng.normal(size=(B, 12)))),
+              tasks.TaskRows(jnp.asarray(A2), jnp.asarray(rng.normal(scale=3.0, size=(B, NV)))))
+    params = jax.vmap(lambda t: controller.paper_controller(ROBOT).default_params(t))(terms)
+    return terms, levels, params.bounds
+
+
+def _run(skip, problem, steps=2):
+    terms, levels, bounds = problem
+    cfg = cascade.CascadeConfig(batch_axis=sim.BATCH_AXIS, skip_pinned=skip)
+    f = jax.jit(jax.vmap(lambda t, lv, b, s: cascade.solve(cfg, t, lv, b, s),
+                         axis_name=sim.BATCH_AXIS))
+    state = jax.vmap(lambda _: cascade.init_state(cfg, NV, [12, NV]))(jnp.arange(B))
+    outs = []
+    for _ in range(steps):  # a cold step, then a warm one from its state
+        tau, info, state = f(terms, levels, bounds, state)
+        outs.append((tau, info, state))
+    return outs
+
+
+def _assert_equal(a, b):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def _count_solves(monkeypatch):
+    """Count the level solves that run (a callback inside each; none in a skipped branch)."""
+    calls = []
+    orig = cascade._reduced_solve
+
+    def counted(*args, **kwargs):
+        out = orig(*args, **kwargs)
+        jax.debug.callback(lambda: calls.append(1))
+        return out
+
+    monkeypatch.setattr(cascade, "_reduced_solve", counted)
+    return calls
+
+
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("free_envs", [(), (2,)], ids=["all_pinned", "one_free"])
+def test_skipped_level_equals_solved_level(monkeypatch, free_envs):
+    problem = _problem(0, free_envs)
+    calls = _count_solves(monkeypatch)
+    ref = _run(False, problem)
+    solved = len(calls)
+    out = _run(True, problem)
+    skipped = solved - (len(calls) - solved)
+    _assert_equal(out, ref)
+    reg = out[-1][1].levels[-1]
+    n_free = np.asarray(reg.n_free)
+    assert (n_free[list(free_envs)] > 0).all() and (np.delete(n_free, free_envs) == 0).all()
+    assert np.asarray(out[-1][1].status == cascade.OK).all()
+    # Of the 3 level solves of each of the 2 steps, the regularization's was skipped on both
+    # when every env was pinned, on neither when one was free.
+    assert skipped == (2 if not free_envs else 0) * solved // 6, (solved, len(calls))
+
+
+@pytest.mark.timeout(300)
+def test_unbound_axis_never_skips(monkeypatch):
+    """Without the named axis (a plain vmap) every level is solved, as before."""
+    terms, levels, bounds = _problem(1)
+    calls = _count_solves(monkeypatch)
+    cfg = cascade.CascadeConfig(batch_axis=sim.BATCH_AXIS)
+    tau, info, _ = jax.jit(jax.vmap(lambda t, lv, b: cascade.solve(cfg, t, lv, b)))(
+        terms, levels, bounds)
+    assert (np.asarray(info.levels[-1].n_free) == 0).all()
+    per_level = len(calls) // 3
+    assert per_level >= 1 and len(calls) == 3 * per_level  # all three levels solved
+
+
+def test_config_validation():
+    with pytest.raises(TypeError, match="skip_pinned"):
+        cascade.CascadeConfig(skip_pinned=1)
