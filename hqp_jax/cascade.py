@@ -420,6 +420,44 @@ def _null_basis(config: CascadeConfig, R: jax.Array, n_x: int,
                                            config.native, prior)
 
 
+def _pins_null_basis(config, batch, pins, task_rows: int, n_x: int, dtype, prior):
+    """``(Z, n_free, basis)`` of the pins so far (``pins``: the blocks kept by the levels above,
+    each level's frozen bound rows its last block), continuing from ``prior``, the basis of
+    every block but the last level's two.
+
+    Where the task rows alone can fill the space (``task_rows ≥ n_x``, static: with the
+    paper's levels, the regularization below a joint-space level 2) and the env axis is bound,
+    in two stages: the last level's task rows first, then, only on control steps where some env
+    of the batch still has a free direction (one decision per step, as
+    :func:`_unless_pinned`), its frozen bound rows. An env whose space the task rows already
+    filled keeps that (empty) null space, which adding rows cannot change, whichever branch
+    ran. On the GPU's Gram–Schmidt kernel the first stage is a 16-row block instead of the
+    joint stack's 64 (15 task + 30 bound rows); the result spans the same subspace where the
+    rank is clear (only the pivot order between the two blocks differs, the rank test is the
+    same). Otherwise (``eigh`` and the native kernel recompute from scratch, so two stages would
+    only add work) one :func:`_null_basis` of the whole stack."""
+    if not pins:
+        return _null_basis(config, jnp.zeros((0, n_x), dtype), n_x, prior)
+    R = jnp.concatenate(pins)
+    method = nullspace.resolve(config.null_space, config.native)
+    staged = (batch.axis is not None and config.skip_pinned and len(pins) >= 2
+              and task_rows >= n_x and method == "gram_schmidt"
+              and not (config.native and jax.default_backend() == "cpu"))
+    if not staged:
+        return _null_basis(config, R, n_x, prior)
+    Z1, f1, b1 = _null_basis(config, jnp.concatenate(pins[:-1]), n_x, prior)
+
+    def extended():
+        Z, f, b = _null_basis(config, R, n_x, b1)
+        return Z, f, b.Q, b.kept
+
+    first = (Z1, f1, b1.Q, b1.kept)
+    any_free = jax.lax.pmax((f1 > 0).astype(jnp.int32), batch.axis) > 0
+    out = jax.lax.cond(any_free, extended, lambda: first)
+    Z, f, Q, kept = jax.tree.map(lambda a, b: jnp.where(f1 > 0, b, a), first, out)
+    return Z, f, nullspace.RowBasis(Q, kept, R.shape[0])
+
+
 class _FastPath(NamedTuple):
     """Static configuration of a level's warm active-set fast path (see :class:`CascadeConfig`
     for each field); hashable, so it travels as a static argument of the custom VJP."""
@@ -795,6 +833,7 @@ def _hierarchy(config, terms, levels, bounds, state, L, Minv):
     lay = _layout(config, terms, bounds, L, Minv)
     x = jnp.zeros(lay.n_x, terms.M.dtype)
     pins = []  # rows kept by lower levels (normalized later)
+    task_rows = 0  # how many of them are task (and equality) rows: static
     basis = None  # the row-space basis of the pins so far (Gram–Schmidt null spaces)
     infos, xs, ys = [], [], []
     eq_mask = jnp.asarray(lay.rows_eq)
@@ -822,9 +861,9 @@ def _hierarchy(config, terms, levels, bounds, state, L, Minv):
             lo = jnp.concatenate([lo, c - bounds.slack_max[k]])
             hi = jnp.concatenate([hi, c - bounds.slack_min[k]])
             eqk = jnp.concatenate([eqk, jnp.zeros(G.shape[0], bool)])
-        R = jnp.concatenate(pins) if pins else jnp.zeros((0, lay.n_x), x.dtype)
         with jax.named_scope(f"hqp.level{k + 1}"):
-            Z, n_free, basis = _null_basis(config, R, lay.n_x, basis)
+            Z, n_free, basis = _pins_null_basis(config, batch, pins, task_rows, lay.n_x, x.dtype,
+                                                basis)
             x, sol = _unless_pinned(
                 config, config.qp, batch, n_free, x, C.shape[0], k == 0,
                 lambda x0, Z=Z, G=G, c=c, C=C, lo=lo, hi=hi, k=k: _reduced_solve(
@@ -833,15 +872,16 @@ def _hierarchy(config, terms, levels, bounds, state, L, Minv):
         frozen = _frozen(config, sol.y, C @ x, lo, hi, eqk)
         if k == 0 and eq_rows:
             pins.append(C * eq_mask[:, None])  # zero rows are ignored by null_basis
-        pins += [G, C * frozen[:, None]]
+            task_rows += len(eq_rows)
+        pins += [G, C * frozen[:, None]]  # the frozen bound rows last (_pins_null_basis)
+        task_rows += G.shape[0]
         infos.append(_info(sol, frozen, n_free, _fast_path(config, config.qp)))
         xs.append(x)
         ys.append(sol.y)
-    R = jnp.concatenate(pins)
     C, lo, hi = lay.rows_C, lo_low, hi_low
     reg_settings = config.reg_qp or config.qp
     with jax.named_scope("hqp.regularization"):
-        Z, n_free, _ = _null_basis(config, R, lay.n_x, basis)
+        Z, n_free, _ = _pins_null_basis(config, batch, pins, task_rows, lay.n_x, x.dtype, basis)
         x, sol = _unless_pinned(
             config, reg_settings, batch, n_free, x, C.shape[0], False,
             lambda x0: _reduced_solve(lay.reg_P, lay.reg_q, C, lo, hi, x0, Z, state.x[-1],

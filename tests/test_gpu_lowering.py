@@ -14,7 +14,8 @@ from hqp_jax import robot as robot_mod
 # how many times per level: the warm active-set step and the compacted fallback's corrections
 # (CascadeConfig.repair_iters: one loop body, lowered once and unrolled on a GPU) for the
 # fast-path configs, one ADMM kernel for ADMM;
-# the two null spaces between levels are nullspace.py's Gram–Schmidt kernel in every config)
+# the null spaces between levels are nullspace.py's Gram–Schmidt kernel in every config: level
+# 2's, and the regularization's in two stages (cascade._pins_null_basis), so three)
 CONFIGS = {
     "default": ({}, "kkt.py", 2),  # kkt="sweep" on a GPU
     "fused": ({"kkt": "fused"}, "active_set_kernel.py", 2),  # the active-set step as one kernel
@@ -40,8 +41,8 @@ def test_gpu_rollout_triton_modules_verify(name, monkeypatch):
             text = fn.trace(*args).lower(lowering_platforms=("cuda",)).as_text()
     assert errors == []
     files = sorted(k.rsplit("/", 1)[-1].split(":")[0] for k in errors.kernels)
-    assert files == sorted([level_kernel] * 3 * per_level + ["nullspace.py"] * 2), errors.kernels
-    assert text.count("__gpu$xla.gpu.triton") == errors.lowered == 3 * per_level + 2
+    assert files == sorted([level_kernel] * 3 * per_level + ["nullspace.py"] * 3), errors.kernels
+    assert text.count("__gpu$xla.gpu.triton") == errors.lowered == 3 * per_level + 3
     # no kernel loops as scf.while: qp_kernel's early stop written with while_loops aborted
     # Triton's compiler on an H200 (2026-12-20) though the verifier accepted it
     assert not any("scf.while" in str(m) for m in errors.modules)

@@ -1,9 +1,14 @@
 """Levels with no free direction left are skipped under the batch axis (``skip_pinned``), float64.
 
 Oracle: the same cascade with ``skip_pinned=False``, which always reduces and solves every
-level. A pinned level's exact solution (the higher levels' x, no multiplier, residuals 0,
-certified) is what the solve returns for it too, so torques, diagnostics and warm starts must
-be equal bit for bit, whether the whole batch skipped the level or only some envs were pinned.
+level and computes each null space in one pass. A pinned level's exact solution (the higher
+levels' x, no multiplier, residuals 0, certified) is what the solve returns for it too, so with
+the eigh null spaces torques, diagnostics and warm starts must be equal bit for bit, whether
+the whole batch skipped the level or only some envs were pinned. With Gram–Schmidt (the GPU's
+method) the regularization's null space is built in two stages (level 2's task rows, then its
+frozen bound rows only where a direction is left): bit for bit where every env is pinned; where
+one is free its basis is another orthonormal basis of the same subspace, so the strictly convex
+regularization QP has the same solution, asserted to 1e-9 (relative to 1 + |value|).
 """
 
 import jax
@@ -49,9 +54,10 @@ def _problem(seed, free_envs=()):
     return terms, levels, params.bounds
 
 
-def _run(skip, problem, steps=2):
+def _run(skip, problem, null_space="auto", steps=2):
     terms, levels, bounds = problem
-    cfg = cascade.CascadeConfig(batch_axis=sim.BATCH_AXIS, skip_pinned=skip)
+    cfg = cascade.CascadeConfig(batch_axis=sim.BATCH_AXIS, skip_pinned=skip,
+                                null_space=null_space)
     f = jax.jit(jax.vmap(lambda t, lv, b, s: cascade.solve(cfg, t, lv, b, s),
                          axis_name=sim.BATCH_AXIS))
     state = jax.vmap(lambda _: cascade.init_state(cfg, NV, [12, NV]))(jnp.arange(B))
@@ -62,35 +68,46 @@ def _run(skip, problem, steps=2):
     return outs
 
 
-def _assert_equal(a, b):
+def _assert_equal(a, b, exact=True):
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        x, y = np.asarray(x), np.asarray(y)
+        if exact or not np.issubdtype(x.dtype, np.floating):
+            np.testing.assert_array_equal(x, y)
+        else:
+            np.testing.assert_array_less(np.abs(x - y), 1e-9 * (1.0 + np.abs(y)))
 
 
-def _count_solves(monkeypatch):
-    """Count the level solves that run (a callback inside each; none in a skipped branch)."""
+def _count(monkeypatch, name):
+    """Count the calls of ``cascade.<name>`` that run (a callback inside each; none in a
+    skipped branch)."""
     calls = []
-    orig = cascade._reduced_solve
+    orig = getattr(cascade, name)
 
     def counted(*args, **kwargs):
         out = orig(*args, **kwargs)
         jax.debug.callback(lambda: calls.append(1))
         return out
 
-    monkeypatch.setattr(cascade, "_reduced_solve", counted)
+    monkeypatch.setattr(cascade, name, counted)
     return calls
 
 
 @pytest.mark.timeout(600)
+@pytest.mark.parametrize("null_space", ["eigh", "gram_schmidt"])
 @pytest.mark.parametrize("free_envs", [(), (2,)], ids=["all_pinned", "one_free"])
-def test_skipped_level_equals_solved_level(monkeypatch, free_envs):
+def test_skipped_level_equals_solved_level(monkeypatch, free_envs, null_space):
     problem = _problem(0, free_envs)
-    calls = _count_solves(monkeypatch)
-    ref = _run(False, problem)
-    solved = len(calls)
-    out = _run(True, problem)
+    calls = _count(monkeypatch, "_reduced_solve")
+    bases = _count(monkeypatch, "_null_basis")
+    ref = _run(False, problem, null_space)
+    solved, based = len(calls), len(bases)
+    out = _run(True, problem, null_space)
     skipped = solved - (len(calls) - solved)
-    _assert_equal(out, ref)
+    _assert_equal(out, ref, exact=null_space == "eigh" or not free_envs)
+    # Null spaces per step: level 1's, level 2's, the regularization's; with Gram–Schmidt the
+    # regularization's in two stages, the second only where some env is free.
+    extra = (len(bases) - based) - based
+    assert extra == (0 if null_space == "eigh" else (0 if not free_envs else 2)), extra
     reg = out[-1][1].levels[-1]
     n_free = np.asarray(reg.n_free)
     assert (n_free[list(free_envs)] > 0).all() and (np.delete(n_free, free_envs) == 0).all()
@@ -104,7 +121,7 @@ def test_skipped_level_equals_solved_level(monkeypatch, free_envs):
 def test_unbound_axis_never_skips(monkeypatch):
     """Without the named axis (a plain vmap) every level is solved, as before."""
     terms, levels, bounds = _problem(1)
-    calls = _count_solves(monkeypatch)
+    calls = _count(monkeypatch, "_reduced_solve")
     cfg = cascade.CascadeConfig(batch_axis=sim.BATCH_AXIS)
     tau, info, _ = jax.jit(jax.vmap(lambda t, lv, b: cascade.solve(cfg, t, lv, b)))(
         terms, levels, bounds)
