@@ -167,8 +167,10 @@ class CascadeConfig:
             QP, for the whole batch) on control steps where no env has a free direction left
             for it (``LevelInfo.n_free = 0`` everywhere), and give each such env the level's
             exact solution, which the solve would return too: nothing changes, the higher
-            levels' x, no multiplier (fast-path levels only; :func:`_unless_pinned`). With
-            the paper's joint-damping level 2 the regularization is pinned on every step.
+            levels' x, no multiplier (fast-path levels only; :func:`_level`). With
+            the paper's joint-damping level 2 the regularization is pinned on every step. On
+            the Gram–Schmidt path such a level's null space is then built in two stages (the
+            task rows, then the frozen bound rows in the same per-step decision).
         rank_tol: threshold on the squared singular values of the row-normalized pinned rows
             (eigh: eigenvalues of their Gram matrix relative to max(1, the largest);
             Gram–Schmidt: the pivot residuals²) below which a direction counts as free.
@@ -418,44 +420,6 @@ def _null_basis(config: CascadeConfig, R: jax.Array, n_x: int,
     with jax.named_scope("hqp.null_space"):
         return nullspace.extend_null_basis(R, n_x, config.rank_tol, config.null_space,
                                            config.native, prior)
-
-
-def _pins_null_basis(config, batch, pins, task_rows: int, n_x: int, dtype, prior):
-    """``(Z, n_free, basis)`` of the pins so far (``pins``: the blocks kept by the levels above,
-    each level's frozen bound rows its last block), continuing from ``prior``, the basis of
-    every block but the last level's two.
-
-    Where the task rows alone can fill the space (``task_rows ≥ n_x``, static: with the
-    paper's levels, the regularization below a joint-space level 2) and the env axis is bound,
-    in two stages: the last level's task rows first, then, only on control steps where some env
-    of the batch still has a free direction (one decision per step, as
-    :func:`_unless_pinned`), its frozen bound rows. An env whose space the task rows already
-    filled keeps that (empty) null space, which adding rows cannot change, whichever branch
-    ran. On the GPU's Gram–Schmidt kernel the first stage is a 16-row block instead of the
-    joint stack's 64 (15 task + 30 bound rows); the result spans the same subspace where the
-    rank is clear (only the pivot order between the two blocks differs, the rank test is the
-    same). Otherwise (``eigh`` and the native kernel recompute from scratch, so two stages would
-    only add work) one :func:`_null_basis` of the whole stack."""
-    if not pins:
-        return _null_basis(config, jnp.zeros((0, n_x), dtype), n_x, prior)
-    R = jnp.concatenate(pins)
-    method = nullspace.resolve(config.null_space, config.native)
-    staged = (batch.axis is not None and config.skip_pinned and len(pins) >= 2
-              and task_rows >= n_x and method == "gram_schmidt"
-              and not (config.native and jax.default_backend() == "cpu"))
-    if not staged:
-        return _null_basis(config, R, n_x, prior)
-    Z1, f1, b1 = _null_basis(config, jnp.concatenate(pins[:-1]), n_x, prior)
-
-    def extended():
-        Z, f, b = _null_basis(config, R, n_x, b1)
-        return Z, f, b.Q, b.kept
-
-    first = (Z1, f1, b1.Q, b1.kept)
-    any_free = jax.lax.pmax((f1 > 0).astype(jnp.int32), batch.axis) > 0
-    out = jax.lax.cond(any_free, extended, lambda: first)
-    Z, f, Q, kept = jax.tree.map(lambda a, b: jnp.where(f1 > 0, b, a), first, out)
-    return Z, f, nullspace.RowBasis(Q, kept, R.shape[0])
 
 
 class _FastPath(NamedTuple):
@@ -862,18 +826,16 @@ def _hierarchy(config, terms, levels, bounds, state, L, Minv):
             hi = jnp.concatenate([hi, c - bounds.slack_min[k]])
             eqk = jnp.concatenate([eqk, jnp.zeros(G.shape[0], bool)])
         with jax.named_scope(f"hqp.level{k + 1}"):
-            Z, n_free, basis = _pins_null_basis(config, batch, pins, task_rows, lay.n_x, x.dtype,
-                                                basis)
-            x, sol = _unless_pinned(
-                config, config.qp, batch, n_free, x, C.shape[0], k == 0,
-                lambda x0, Z=Z, G=G, c=c, C=C, lo=lo, hi=hi, k=k: _reduced_solve(
+            x, sol, n_free, basis = _level(
+                config, config.qp, batch, pins, task_rows, lay.n_x, basis, x, C.shape[0],
+                k == 0, lambda x0, Z, G=G, c=c, C=C, lo=lo, hi=hi, k=k: _reduced_solve(
                     G.T @ G, -G.T @ c, C, lo, hi, x0, Z, state.x[k], state.y[k], config.qp,
                     eq_rows if k == 0 else (), config.warm_active_set, batch))
         frozen = _frozen(config, sol.y, C @ x, lo, hi, eqk)
         if k == 0 and eq_rows:
             pins.append(C * eq_mask[:, None])  # zero rows are ignored by null_basis
             task_rows += len(eq_rows)
-        pins += [G, C * frozen[:, None]]  # the frozen bound rows last (_pins_null_basis)
+        pins += [G, C * frozen[:, None]]  # the frozen bound rows last (see _level)
         task_rows += G.shape[0]
         infos.append(_info(sol, frozen, n_free, _fast_path(config, config.qp)))
         xs.append(x)
@@ -881,12 +843,11 @@ def _hierarchy(config, terms, levels, bounds, state, L, Minv):
     C, lo, hi = lay.rows_C, lo_low, hi_low
     reg_settings = config.reg_qp or config.qp
     with jax.named_scope("hqp.regularization"):
-        Z, n_free, _ = _pins_null_basis(config, batch, pins, task_rows, lay.n_x, x.dtype, basis)
-        x, sol = _unless_pinned(
-            config, reg_settings, batch, n_free, x, C.shape[0], False,
-            lambda x0: _reduced_solve(lay.reg_P, lay.reg_q, C, lo, hi, x0, Z, state.x[-1],
-                                      state.y[-1], reg_settings, (), config.warm_active_set,
-                                      batch))
+        x, sol, n_free, _ = _level(
+            config, reg_settings, batch, pins, task_rows, lay.n_x, basis, x, C.shape[0], False,
+            lambda x0, Z: _reduced_solve(lay.reg_P, lay.reg_q, C, lo, hi, x0, Z, state.x[-1],
+                                         state.y[-1], reg_settings, (), config.warm_active_set,
+                                         batch))
     frozen = _frozen(config, sol.y, C @ x, lo, hi, eq_mask)
     infos.append(_info(sol, frozen, n_free, _fast_path(config, reg_settings)))
     xs.append(x)
@@ -894,36 +855,98 @@ def _hierarchy(config, terms, levels, bounds, state, L, Minv):
     return lay.tau(x), tuple(infos), CascadeState(x=tuple(xs), y=tuple(ys))
 
 
-def _unless_pinned(config, settings, batch, n_free, x0, m, first, solve):
-    """``solve(x0)`` → ``(x, sol)`` of a level, skipped for the whole batch where no env of
-    it has a free direction left.
+def _level(config, settings, batch, pins, task_rows: int, n_x: int, prior, x0, m: int,
+           first: bool, solve):
+    """One level on the pins so far: its null space, then ``solve(x0, Z)`` → ``(x, sol)``;
+    returns ``(x, sol, n_free, basis)``.
 
-    A level whose null space is empty (``n_free = 0``: ``Z = 0`` exactly, every bound row
-    numerically zero on it and dropped) has the exact solution ``x = x0``, ``z = 0``, no
-    multiplier, residuals 0, and its warm active set (nothing held) certifies it; that is what
-    :func:`_reduced_solve` computes for it, at the cost of a whole level (on the GPU with the
-    paper's joint-damping level 2, the regularization below it is pinned on every step). Under
-    the named batch axis the level's reduction and solve run, for the whole batch, only when
-    some env has ``n_free > 0`` (one decision per control step, as
-    :func:`hqp_jax.sim.constrained_acc` decides for MJX's constraint solver); a pinned env
+    ``pins``: the row blocks kept by the levels above, each level's frozen bound rows its last
+    block; ``prior``: the :class:`hqp_jax.nullspace.RowBasis` of all blocks but the last
+    level's; ``task_rows`` (static): how many pinned rows are task (or equality) rows; ``m``:
+    the level's bound rows.
+
+    **Pinned levels are skipped** (``CascadeConfig.skip_pinned``). A level whose null space is
+    empty (``n_free = 0``: ``Z = 0`` exactly, every bound row numerically zero on it and
+    dropped) has the exact solution ``x = x0``, ``z = 0``, no multiplier, residuals 0, its
+    warm active set (nothing held) certified: what :func:`_reduced_solve` returns for it, at
+    the cost of a whole level. Under the named batch axis the solve runs, for the whole batch,
+    only on control steps where some env has ``n_free > 0`` (one decision per step, as
+    :func:`hqp_jax.sim.constrained_acc` decides for MJX's constraint solver), and a pinned env
     takes that exact solution whichever branch ran, so no env's result depends on another's.
-    Only on the fast path (the only one whose pinned solution is this exact point with
-    ``LevelInfo.fast`` set), without a bound axis (a single instance, a plain ``vmap``:
-    there the conditional would be a select or cost more than it saves on a CPU), and
-    for level 1 (no pins, ``n_free = n_x``) the level always runs
-    (``CascadeConfig.skip_pinned`` off: always)."""
-    if (first or batch.axis is None or not config.skip_pinned
-            or not _fast_path(config, settings)):
-        return solve(x0)
+    Fast-path levels below the first only (no other solver returns this point with
+    ``LevelInfo.fast`` set); without the bound axis (a single instance, a plain ``vmap``: the
+    conditional would be a select there, or cost more than it saves on a CPU) every level runs.
+
+    **Two stages** where the skip applies, the null space is Gram–Schmidt's (the GPU's; eigh
+    and the native kernel recompute from scratch) and the task rows alone can fill the space
+    (``task_rows ≥ n_x``: with the paper's levels, the regularization below the joint-damping
+    level 2): the last level's task rows first (on a GPU a 16-row kernel block instead of the
+    joint stack's 64), then, in the same per-step decision, its frozen bound rows and the solve,
+    only where some env still has a free direction. An env that the task rows already pinned
+    keeps its empty null space, which adding rows cannot change. The basis spans the same
+    subspace as one pass where the rank is clear: only the pivot order between the two blocks
+    differs, the rank test is the same."""
     dtype = x0.dtype
-    zero = jnp.zeros((), dtype)
-    pinned = (x0, qpsolve.QPSolution(
-        x=jnp.zeros_like(x0), z=jnp.zeros(m, dtype), y=jnp.zeros(m, dtype), prim_res=zero,
-        dual_res=zero, status=jnp.asarray(qpsolve.SOLVED, jnp.int32),
-        polished=jnp.asarray(True)))
-    any_free = jax.lax.pmax((n_free > 0).astype(jnp.int32), batch.axis) > 0
-    out = jax.lax.cond(any_free, solve, lambda x0: pinned, x0)
-    return jax.tree.map(lambda p, o: jnp.where(n_free > 0, o, p), pinned, out)
+    if not pins:  # the first level: the whole space
+        Z, n_free, basis = _null_basis(config, jnp.zeros((0, n_x), dtype), n_x, prior)
+        return (*solve(x0, Z), n_free, basis)
+    R = jnp.concatenate(pins)
+    skip = (not first and batch.axis is not None and config.skip_pinned
+            and _fast_path(config, settings))
+    gram_schmidt = (nullspace.resolve(config.null_space, config.native) == "gram_schmidt"
+                    and not (config.native and jax.default_backend() == "cpu"))
+    decide = skip and task_rows >= n_x
+    if not (gram_schmidt and len(pins) >= 2 and _two_stages(decide)):
+        Z, n_free, basis = _null_basis(config, R, n_x, prior)
+        return (*_unless_pinned(skip, batch.axis, n_free, x0, m, lambda x: solve(x, Z)),
+                n_free, basis)
+    Z1, f1, b1 = _null_basis(config, jnp.concatenate(pins[:-1]), n_x, prior)
+    if not decide:  # both stages on every step (scripts' probes only: _two_stages)
+        Z, n_free, basis = _null_basis(config, R, n_x, b1)
+        return (*_unless_pinned(skip, batch.axis, n_free, x0, m, lambda x: solve(x, Z)),
+                n_free, basis)
+    first_stage = (Z1, f1, b1.Q, b1.kept)
+
+    def rest():  # the frozen rows, then the level
+        Z, f, b = _null_basis(config, R, n_x, b1)
+        Z, f, Q, kept = _where(f1 > 0, (Z, f, b.Q, b.kept), first_stage)
+        return (*_unless_pinned(True, batch.axis, f, x0, m, lambda x: solve(x, Z)), f, Q, kept)
+
+    pinned = (*_pinned(x0, m), f1, b1.Q, b1.kept)
+    any_free = jax.lax.pmax((f1 > 0).astype(jnp.int32), batch.axis) > 0
+    x, sol, n_free, Q, kept = _where(f1 > 0, jax.lax.cond(any_free, rest, lambda: pinned),
+                                     pinned)
+    return x, sol, n_free, nullspace.RowBasis(Q, kept, R.shape[0])
+
+
+def _two_stages(decide: bool) -> bool:
+    """Whether a Gram–Schmidt hand-over runs in two stages (see :func:`_level`): where the
+    second can be skipped by the per-step decision (``decide``)."""
+    return decide
+
+
+def _where(pred, a, b):
+    """Per env: the pytree ``a`` where ``pred`` (a scalar), else ``b``."""
+    return jax.tree.map(lambda u, v: jnp.where(pred, u, v), a, b)
+
+
+def _pinned(x0, m: int):
+    """``(x, sol)`` of a level with an empty null space (see :func:`_level`)."""
+    zero = jnp.zeros((), x0.dtype)
+    return x0, qpsolve.QPSolution(
+        x=jnp.zeros_like(x0), z=jnp.zeros(m, x0.dtype), y=jnp.zeros(m, x0.dtype),
+        prim_res=zero, dual_res=zero, status=jnp.asarray(qpsolve.SOLVED, jnp.int32),
+        polished=jnp.asarray(True))
+
+
+def _unless_pinned(skip: bool, axis, n_free, x0, m: int, solve):
+    """``solve(x0)``, or with ``skip`` only on steps where some env of the ``axis`` batch has
+    ``n_free > 0``, each pinned env taking :func:`_pinned` (see :func:`_level`)."""
+    if not skip:
+        return solve(x0)
+    pinned = _pinned(x0, m)
+    any_free = jax.lax.pmax((n_free > 0).astype(jnp.int32), axis) > 0
+    return _where(n_free > 0, jax.lax.cond(any_free, solve, lambda x0: pinned, x0), pinned)
 
 
 def _frozen(config, y, Cx, lo, hi, eq):

@@ -15,18 +15,19 @@ from hqp_jax import robot as robot_mod
 # (CascadeConfig.repair_iters: one loop body, lowered once and unrolled on a GPU) for the
 # fast-path configs, one ADMM kernel for ADMM;
 # the null spaces between levels are nullspace.py's Gram–Schmidt kernel in every config: level
-# 2's, and the regularization's in two stages (cascade._pins_null_basis), so three)
+# 2's, and the regularization's, in two stages where it can be skipped when pinned (the
+# fast-path configs, cascade._level), so three there and two for ADMM)
 CONFIGS = {
-    "default": ({}, "kkt.py", 2),  # kkt="sweep" on a GPU
-    "fused": ({"kkt": "fused"}, "active_set_kernel.py", 2),  # the active-set step as one kernel
-    "admm": ({"qp": qp.ADMMSettings(grad="implicit")}, "qp_kernel.py", 1),  # ADMM levels
+    "default": ({}, "kkt.py", 2, 3),  # kkt="sweep" on a GPU
+    "fused": ({"kkt": "fused"}, "active_set_kernel.py", 2, 3),  # the active-set step, one kernel
+    "admm": ({"qp": qp.ADMMSettings(grad="implicit")}, "qp_kernel.py", 1, 2),  # ADMM levels
 }
 
 
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize("name", sorted(CONFIGS))
 def test_gpu_rollout_triton_modules_verify(name, monkeypatch):
-    kw, level_kernel, per_level = CONFIGS[name]
+    kw, level_kernel, per_level, null_spaces = CONFIGS[name]
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     with jax.enable_x64(False):
         robot = robot_mod.load()
@@ -41,8 +42,9 @@ def test_gpu_rollout_triton_modules_verify(name, monkeypatch):
             text = fn.trace(*args).lower(lowering_platforms=("cuda",)).as_text()
     assert errors == []
     files = sorted(k.rsplit("/", 1)[-1].split(":")[0] for k in errors.kernels)
-    assert files == sorted([level_kernel] * 3 * per_level + ["nullspace.py"] * 3), errors.kernels
-    assert text.count("__gpu$xla.gpu.triton") == errors.lowered == 3 * per_level + 3
+    assert files == sorted([level_kernel] * 3 * per_level + ["nullspace.py"] * null_spaces), \
+        errors.kernels
+    assert text.count("__gpu$xla.gpu.triton") == errors.lowered == 3 * per_level + null_spaces
     # no kernel loops as scf.while: qp_kernel's early stop written with while_loops aborted
     # Triton's compiler on an H200 (2026-12-20) though the verifier accepted it
     assert not any("scf.while" in str(m) for m in errors.modules)
