@@ -133,3 +133,30 @@ def test_unbound_axis_never_skips(monkeypatch):
 def test_config_validation():
     with pytest.raises(TypeError, match="skip_pinned"):
         cascade.CascadeConfig(skip_pinned=1)
+
+
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("free_envs", [(), (2,)], ids=["all_pinned", "one_free"])
+def test_gradient_through_skipped_level(free_envs, null_space="gram_schmidt"):
+    """d(Σ τ·w)/d(b₁, b₂) through the skipped, two-stage levels (Gram–Schmidt: both
+    conditionals) equals the plain one to 1e-8 (relative to 1 + |value|)."""
+    terms, levels, bounds = _problem(3, free_envs)
+    wts = jnp.asarray(np.random.default_rng(7).normal(size=(B, NV)))
+
+    def grad(skip):
+        cfg = cascade.CascadeConfig(batch_axis=sim.BATCH_AXIS, skip_pinned=skip,
+                                    null_space=null_space)
+
+        def loss(b1, b2):
+            lv = (levels[0]._replace(b=b1), levels[1]._replace(b=b2))
+            tau = jax.vmap(lambda t, l, b: cascade.solve(cfg, t, l, b)[0],
+                           axis_name=sim.BATCH_AXIS)(terms, lv, bounds)
+            return jnp.sum(tau * wts)
+
+        return jax.jit(jax.grad(loss, argnums=(0, 1)))(levels[0].b, levels[1].b)
+
+    ref, out = grad(False), grad(True)
+    for g, r in zip(out, ref, strict=True):
+        g, r = np.asarray(g), np.asarray(r)
+        assert np.all(np.isfinite(g)) and np.abs(r).max() > 0
+        np.testing.assert_array_less(np.abs(g - r), 1e-8 * (1.0 + np.abs(r)))
