@@ -13,11 +13,11 @@ optimum, so torques agree to 1e-9 (measured 2e-12) and more levels are certified
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
+from states import random_terms
 
-from hqp_jax import cascade, controller, dynamics, qp, robot, sim
+from hqp_jax import cascade, controller, qp, robot, sim
 
 ROBOT = robot.load()
 B = 12
@@ -27,15 +27,7 @@ def hard_batch(seed=0):
     """B states of the working region with 2 cm level-1 targets, kp = 1000 and torque limits at
     30 % on a random third of the joints: in a cold start many envs' empty active set fails."""
     rng = np.random.default_rng(seed)
-    m = ROBOT.model
-    d = mujoco.MjData(m)
-    out = []
-    for _ in range(B):
-        d.qpos[:] = np.clip(ROBOT.home + rng.normal(scale=0.3, size=m.nq), m.jnt_range[:, 0],
-                            m.jnt_range[:, 1])
-        d.qvel[:] = rng.normal(scale=0.3, size=m.nv)
-        out.append(jax.tree.map(np.copy, dynamics.mujoco_terms(ROBOT, d)))
-    terms = jax.tree.map(lambda *a: jnp.asarray(np.stack(a)), *out)
+    terms = random_terms(ROBOT, rng, B)
     base = controller.paper_controller(ROBOT)
     params = jax.vmap(lambda t: base.default_params(t, kp=1000.0))(terms)
     off = jnp.asarray(rng.normal(scale=0.02, size=(B, 3)))

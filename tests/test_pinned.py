@@ -13,28 +13,15 @@ regularization QP has the same solution, asserted to 1e-9 (relative to 1 + |valu
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
+from states import random_terms
 
-from hqp_jax import cascade, controller, dynamics, robot, sim, tasks
+from hqp_jax import cascade, controller, robot, sim, tasks
 
 ROBOT = robot.load()
 NV = ROBOT.nv
 B = 6
-
-
-def _terms(seed):
-    rng = np.random.default_rng(seed)
-    m = ROBOT.model
-    d = mujoco.MjData(m)
-    out = []
-    for _ in range(B):
-        d.qpos[:] = np.clip(ROBOT.home + rng.normal(scale=0.3, size=m.nq), m.jnt_range[:, 0],
-                            m.jnt_range[:, 1])
-        d.qvel[:] = rng.normal(scale=0.3, size=m.nv)
-        out.append(jax.tree.map(np.copy, dynamics.mujoco_terms(ROBOT, d)))
-    return jax.tree.map(lambda *a: jnp.asarray(np.stack(a)), *out)
 
 
 def _problem(seed, free_envs=()):
@@ -43,7 +30,7 @@ def _problem(seed, free_envs=()):
     keeps only its first joint (zero rows: 12 + 1 pins, the regularization keeps two free
     directions)."""
     rng = np.random.default_rng(seed + 100)
-    terms = _terms(seed)
+    terms = random_terms(ROBOT, np.random.default_rng(seed), B)
     J = terms.J.reshape(B, -1, NV)[:, :12]
     A2 = np.tile(np.eye(NV), (B, 1, 1))
     for e in free_envs:

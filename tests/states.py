@@ -1,0 +1,22 @@
+"""Random robot states for the batched tests: C MuJoCo terms stacked along a batch axis."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from hqp_jax import dynamics
+
+
+def random_terms(robot, rng: np.random.Generator, n: int, scale: float = 0.3):
+    """``n`` states around ``robot.home`` (positions N(0, scale²) clipped to the joint ranges,
+    velocities N(0, scale²)), their :class:`hqp_jax.dynamics.Terms` stacked (leading axis n)."""
+    m = robot.model
+    d = mujoco.MjData(m)
+    out = []
+    for _ in range(n):
+        d.qpos[:] = np.clip(robot.home + rng.normal(scale=scale, size=m.nq), m.jnt_range[:, 0],
+                            m.jnt_range[:, 1])
+        d.qvel[:] = rng.normal(scale=scale, size=m.nv)
+        out.append(jax.tree.map(np.copy, dynamics.mujoco_terms(robot, d)))
+    return jax.tree.map(lambda *a: jnp.asarray(np.stack(a)), *out)
