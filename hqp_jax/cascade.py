@@ -163,9 +163,10 @@ class CascadeConfig:
             a GPU, its plain-JAX form elsewhere; implicit gradients) or ``"auto"`` (default:
             the kernel on a GPU where the settings ask for implicit gradients, ``"xla"``
             otherwise, so an unrolled derivative stays unrolled).
-        skip_pinned: under ``batch_axis``, skip a level below the first (its reduction and
-            QP, for the whole batch) on control steps where no env has a free direction left
-            for it (``LevelInfo.n_free = 0`` everywhere), and give each such env the level's
+        skip_pinned: under ``batch_axis``, skip a level below the first whose higher levels'
+            task rows alone can fill the space (its reduction and QP, for the whole batch) on
+            control steps where no env has a free direction left for it
+            (``LevelInfo.n_free = 0`` everywhere), and give each such env the level's
             exact solution, which the solve would return too: nothing changes, the higher
             levels' x, no multiplier (fast-path levels only; :func:`_level`). With
             the paper's joint-damping level 2 the regularization is pinned on every step. On
@@ -874,34 +875,38 @@ def _level(config, settings, batch, pins, task_rows: int, n_x: int, prior, x0, m
     :func:`hqp_jax.sim.constrained_acc` decides for MJX's constraint solver), and a pinned env
     takes that exact solution whichever branch ran, so no env's result depends on another's.
     Fast-path levels below the first only (no other solver returns this point with
-    ``LevelInfo.fast`` set); without the bound axis (a single instance, a plain ``vmap``: the
-    conditional would be a select there, or cost more than it saves on a CPU) every level runs.
+    ``LevelInfo.fast`` set), and only where the task rows alone can fill the space
+    (``task_rows ≥ n_x``, static); without the bound axis (a single instance, a plain ``vmap``:
+    the conditional would be a select there, or cost more than it saves on a CPU) every level
+    runs.
 
-    **Two stages** where the skip applies, the null space is Gram–Schmidt's (the GPU's; eigh
-    and the native kernel recompute from scratch) and the task rows alone can fill the space
-    (``task_rows ≥ n_x``: with the paper's levels, the regularization below the joint-damping
-    level 2): the last level's task rows first (on a GPU a 16-row kernel block instead of the
-    joint stack's 64), then, in the same per-step decision, its frozen bound rows and the solve,
-    only where some env still has a free direction. An env that the task rows already pinned
-    keeps its empty null space, which adding rows cannot change. The basis spans the same
-    subspace as one pass where the rank is clear: only the pivot order between the two blocks
-    differs, the rank test is the same."""
+    **Two stages** where the skip applies (with the paper's levels: the regularization below
+    the joint-damping level 2) and the null space is Gram–Schmidt's (the GPU's; eigh and the
+    native kernel recompute from scratch): the last level's task rows first (on a GPU a 16-row
+    kernel block instead of the joint stack's 64), then, in the same per-step decision, its
+    frozen bound rows and the solve, only where some env still has a free direction. An env
+    that the task rows already pinned keeps its empty null space, which adding rows cannot
+    change. The basis spans the same subspace as one pass where the rank is clear: only the
+    pivot order between the two blocks differs, the rank test is the same."""
     dtype = x0.dtype
     if not pins:  # the first level: the whole space
         Z, n_free, basis = _null_basis(config, jnp.zeros((0, n_x), dtype), n_x, prior)
         return (*solve(x0, Z), n_free, basis)
     R = jnp.concatenate(pins)
+    # Only where the task rows alone can fill the space: elsewhere (the paper's level 2 below
+    # 12 task rows) a level is pinned only by frozen bound rows, rarely, and the decision and
+    # its per-env selects are paid on every step: level 2's own scope held 9.1 ns per env-step
+    # in session 31's H100 profile at 16 384 envs, 2.9 in session 30's H200 one.
     skip = (not first and batch.axis is not None and config.skip_pinned
-            and _fast_path(config, settings))
+            and _fast_path(config, settings) and task_rows >= n_x)
     gram_schmidt = (nullspace.resolve(config.null_space, config.native) == "gram_schmidt"
                     and not (config.native and jax.default_backend() == "cpu"))
-    decide = skip and task_rows >= n_x
-    if not (gram_schmidt and len(pins) >= 2 and _two_stages(decide)):
+    if not (gram_schmidt and len(pins) >= 2 and _two_stages(skip)):
         Z, n_free, basis = _null_basis(config, R, n_x, prior)
         return (*_unless_pinned(skip, batch.axis, n_free, x0, m, lambda x: solve(x, Z)),
                 n_free, basis)
     Z1, f1, b1 = _null_basis(config, jnp.concatenate(pins[:-1]), n_x, prior)
-    if not decide:  # both stages on every step (scripts' probes only: _two_stages)
+    if not skip:  # both stages on every step (scripts' probes only: _two_stages)
         Z, n_free, basis = _null_basis(config, R, n_x, b1)
         return (*_unless_pinned(skip, batch.axis, n_free, x0, m, lambda x: solve(x, Z)),
                 n_free, basis)
