@@ -893,10 +893,10 @@ def _level(config, settings, batch, pins, task_rows: int, n_x: int, prior, x0, m
         Z, n_free, basis = _null_basis(config, jnp.zeros((0, n_x), dtype), n_x, prior)
         return (*solve(x0, Z), n_free, basis)
     R = jnp.concatenate(pins)
-    # Only where the task rows alone can fill the space: elsewhere (the paper's level 2 below
-    # 12 task rows) a level is pinned only by frozen bound rows, rarely, and the decision and
-    # its per-env selects are paid on every step: level 2's own scope held 9.1 ns per env-step
-    # in session 31's H100 profile at 16 384 envs, 2.9 in session 30's H200 one.
+    # Only where the task rows alone can fill the space. Elsewhere (the paper's level 2, below
+    # level 1's 12 task rows) only frozen bound rows can pin a level, rarely, while the
+    # decision and its per-env selects are paid on every step: level 2's own scope held 9.1 ns
+    # per env-step in session 31's H100 profile at 16 384 envs, 2.9 in session 30's H200 one.
     skip = (not first and batch.axis is not None and config.skip_pinned
             and _fast_path(config, settings) and task_rows >= n_x)
     gram_schmidt = (nullspace.resolve(config.null_space, config.native) == "gram_schmidt"
