@@ -901,15 +901,11 @@ def _level(config, settings, batch, pins, task_rows: int, n_x: int, prior, x0, m
             and _fast_path(config, settings) and task_rows >= n_x)
     gram_schmidt = (nullspace.resolve(config.null_space, config.native) == "gram_schmidt"
                     and not (config.native and jax.default_backend() == "cpu"))
-    if not (gram_schmidt and len(pins) >= 2 and _two_stages(skip)):
+    if not (skip and gram_schmidt and len(pins) >= 2):
         Z, n_free, basis = _null_basis(config, R, n_x, prior)
         return (*_unless_pinned(skip, batch.axis, n_free, x0, m, lambda x: solve(x, Z)),
                 n_free, basis)
     Z1, f1, b1 = _null_basis(config, jnp.concatenate(pins[:-1]), n_x, prior)
-    if not skip:  # both stages on every step (scripts' probes only: _two_stages)
-        Z, n_free, basis = _null_basis(config, R, n_x, b1)
-        return (*_unless_pinned(skip, batch.axis, n_free, x0, m, lambda x: solve(x, Z)),
-                n_free, basis)
     first_stage = (Z1, f1, b1.Q, b1.kept)
 
     def rest():  # the frozen rows, then the level
@@ -918,16 +914,15 @@ def _level(config, settings, batch, pins, task_rows: int, n_x: int, prior, x0, m
         return (*_unless_pinned(True, batch.axis, f, x0, m, lambda x: solve(x, Z)), f, Q, kept)
 
     pinned = (*_pinned(x0, m), f1, b1.Q, b1.kept)
-    any_free = jax.lax.pmax((f1 > 0).astype(jnp.int32), batch.axis) > 0
-    x, sol, n_free, Q, kept = _where(f1 > 0, jax.lax.cond(any_free, rest, lambda: pinned),
-                                     pinned)
+    x, sol, n_free, Q, kept = _where_free(batch.axis, f1, rest, pinned)
     return x, sol, n_free, nullspace.RowBasis(Q, kept, R.shape[0])
 
 
-def _two_stages(decide: bool) -> bool:
-    """Whether a Gram–Schmidt hand-over runs in two stages (see :func:`_level`): where the
-    second can be skipped by the per-step decision (``decide``)."""
-    return decide
+def _where_free(axis, n_free, run, pinned):
+    """``run()`` for the whole ``axis`` batch only on steps where some env has ``n_free > 0``
+    (one decision per step); each env with ``n_free = 0`` takes ``pinned`` either way."""
+    any_free = jax.lax.pmax((n_free > 0).astype(jnp.int32), axis) > 0
+    return _where(n_free > 0, jax.lax.cond(any_free, run, lambda: pinned), pinned)
 
 
 def _where(pred, a, b):
@@ -949,9 +944,7 @@ def _unless_pinned(skip: bool, axis, n_free, x0, m: int, solve):
     ``n_free > 0``, each pinned env taking :func:`_pinned` (see :func:`_level`)."""
     if not skip:
         return solve(x0)
-    pinned = _pinned(x0, m)
-    any_free = jax.lax.pmax((n_free > 0).astype(jnp.int32), axis) > 0
-    return _where(n_free > 0, jax.lax.cond(any_free, solve, lambda x0: pinned, x0), pinned)
+    return _where_free(axis, n_free, lambda: solve(x0), _pinned(x0, m))
 
 
 def _frozen(config, y, Cx, lo, hi, eq):

@@ -6,9 +6,12 @@ program. Usage (on a GPU)::
     python docs/results/probe_warps_s31.py --sweep-warps 2 --gs-warps 4 -- --batches 16384 ...
 
 Everything after ``--`` goes to ``bench_gpu.py``'s ``main``. ``--gs-warps 0`` keeps the
-package's rule (~32 values of the row block per thread). ``--stage-all``: every Gram–Schmidt
-hand-over in two stages (task rows, then frozen bound rows), not only those whose second
-stage the per-step decision can skip (``hqp_jax.cascade._two_stages``).
+package's rule (~32 values of the row block per thread).
+
+The README's "every hand-over in two stages" row (3.63 × 10⁶ at 16 384 on an H100) was made
+with this probe's former ``--stage-all`` option at c040bc5, which patched a hook of
+``hqp_jax.cascade`` that only it used (``_two_stages``); both were removed once that
+measurement had ruled the variant out.
 """
 
 import argparse
@@ -19,7 +22,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2] / "scripts"))
 
 import bench_gpu  # noqa: E402
 
-from hqp_jax import cascade, kkt, nullspace  # noqa: E402
+from hqp_jax import kkt, nullspace  # noqa: E402
 
 
 def main() -> int:
@@ -29,16 +32,12 @@ def main() -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--sweep-warps", type=int, default=kkt._NUM_WARPS)
     p.add_argument("--gs-warps", type=int, default=0)
-    p.add_argument("--stage-all", action="store_true")
     a = p.parse_args(own)
-    if a.stage_all:
-        cascade._two_stages = lambda decide: True
     kkt._NUM_WARPS = a.sweep_warps
     if a.gs_warps:
         nullspace._num_warps = lambda rows, cols: a.gs_warps
     print(f"probe: sweep warps {a.sweep_warps}, Gram-Schmidt warps "
-          f"{a.gs_warps or 'default'}, two-stage hand-overs "
-          f"{'everywhere' if a.stage_all else 'where skippable'}", flush=True)
+          f"{a.gs_warps or 'default'}", flush=True)
     return bench_gpu.main(rest)
 
 
