@@ -172,6 +172,11 @@ class CascadeConfig:
             the paper's joint-damping level 2 the regularization is pinned on every step. On
             the Gram–Schmidt path such a level's null space is then built in two stages (the
             task rows, then the frozen bound rows in the same per-step decision).
+        compact_frozen: under ``batch_axis`` on the Gram–Schmidt path, gather the higher
+            level's frozen bound rows (usually 0–3 of 30) into the few rows its task rows
+            leave free in the null-space kernel's block (below the paper's level 1: a 16-row
+            block instead of 64), the full stack on control steps where some env froze more
+            (:func:`_frozen_null_basis`). The same basis.
         rank_tol: threshold on the squared singular values of the row-normalized pinned rows
             (eigh: eigenvalues of their Gram matrix relative to max(1, the largest);
             Gram–Schmidt: the pivot residuals²) below which a direction counts as free.
@@ -206,6 +211,7 @@ class CascadeConfig:
     null_space: str = "auto"
     admm_impl: str = "auto"
     skip_pinned: bool = True
+    compact_frozen: bool = True
     rank_tol: float = 1e-13
     freeze_tol: float = 1e-7
     active_tol: float = 1e-6
@@ -238,6 +244,8 @@ class CascadeConfig:
             raise ValueError(f"repair_iters must be an int >= 0, got {self.repair_iters!r}")
         if not isinstance(self.skip_pinned, bool):
             raise TypeError(f"skip_pinned must be a bool, got {self.skip_pinned!r}")
+        if not isinstance(self.compact_frozen, bool):
+            raise TypeError(f"compact_frozen must be a bool, got {self.compact_frozen!r}")
         if not isinstance(self.native, bool):
             raise TypeError(f"native must be a bool, got {self.native!r}")
         if self.held_capacity is not None and not (
@@ -901,21 +909,58 @@ def _level(config, settings, batch, pins, task_rows: int, n_x: int, prior, x0, m
             and _fast_path(config, settings) and task_rows >= n_x)
     gram_schmidt = (nullspace.resolve(config.null_space, config.native) == "gram_schmidt"
                     and not (config.native and jax.default_backend() == "cpu"))
+    compact = gram_schmidt and batch.axis is not None and config.compact_frozen
     if not (skip and gram_schmidt and len(pins) >= 2):
-        Z, n_free, basis = _null_basis(config, R, n_x, prior)
+        Z, n_free, basis = _frozen_null_basis(config, compact, batch.axis, pins, n_x, prior)
         return (*_unless_pinned(skip, batch.axis, n_free, x0, m, lambda x: solve(x, Z)),
                 n_free, basis)
     Z1, f1, b1 = _null_basis(config, jnp.concatenate(pins[:-1]), n_x, prior)
     first_stage = (Z1, f1, b1.Q, b1.kept)
 
     def rest():  # the frozen rows, then the level
-        Z, f, b = _null_basis(config, R, n_x, b1)
+        Z, f, b = _frozen_null_basis(config, compact, batch.axis, pins, n_x, b1)
         Z, f, Q, kept = _where(f1 > 0, (Z, f, b.Q, b.kept), first_stage)
         return (*_unless_pinned(True, batch.axis, f, x0, m, lambda x: solve(x, Z)), f, Q, kept)
 
     pinned = (*_pinned(x0, m), f1, b1.Q, b1.kept)
     x, sol, n_free, Q, kept = _where_free(batch.axis, f1, rest, pinned)
     return x, sol, n_free, nullspace.RowBasis(Q, kept, R.shape[0])
+
+
+def _frozen_null_basis(config, compact: bool, axis, pins, n_x: int, prior):
+    """:func:`_null_basis` of ``concatenate(pins)``, whose last block is the frozen bound rows
+    of the level above (``C · frozen``: m rows, usually all but 0–3 of them zero).
+
+    With ``compact`` (``CascadeConfig.compact_frozen``; the Gram–Schmidt path under the named
+    batch axis) the frozen block's nonzero rows are gathered, in their order, into the
+    capacity ``K`` that the rows before them leave free in their kernel block (Triton blocks
+    are powers of two, at least 16): below the paper's level 1 (12 task rows) ``K = 4``, a
+    16-row block instead of the 64 of 12 + 30 rows. The rank-revealing Gram–Schmidt pivots on
+    the largest residual, first index on ties, and never on a zero row, so the order of the
+    nonzero rows is all it sees: the basis is the same, to the bit where the sums agree. On
+    control steps where some env of the batch froze more than ``K`` rows (one decision per
+    step) the whole batch takes the full stack. Elsewhere, or where the gather would not
+    shrink the block, the full stack."""
+    R = jnp.concatenate(pins)
+    F = pins[-1]
+    m = F.shape[0]
+    before = R.shape[0] - m - (prior.rows if prior is not None else 0)
+    block = nullspace.kernel_rows
+    capacity = block(before + 1) - before
+    if not compact or block(before + capacity) >= block(before + m):
+        return _null_basis(config, R, n_x, prior)
+
+    def run(rows):
+        Z, f, b = _null_basis(config, rows, n_x, prior)
+        return Z, f, b.Q, b.kept
+
+    live = jnp.any(F != 0, axis=1)
+    idx = jnp.nonzero(live, size=capacity, fill_value=m)[0]  # m: the zero row appended below
+    Fc = jnp.concatenate([F, jnp.zeros((1, n_x), F.dtype)])[idx]
+    over = jax.lax.pmax((jnp.sum(live) > capacity).astype(jnp.int32), axis) > 0
+    Z, f, Q, kept = jax.lax.cond(over, lambda: run(R),
+                                 lambda: run(jnp.concatenate([*pins[:-1], Fc])))
+    return Z, f, nullspace.RowBasis(Q, kept, R.shape[0])
 
 
 def _where_free(axis, n_free, run, pinned):

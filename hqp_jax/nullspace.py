@@ -333,6 +333,12 @@ def _gram_schmidt(Rn: jax.Array, n: int, rank_tol: float, init=None, r: int | No
     return Z, free, Q, kept
 
 
+def kernel_rows(rows: int) -> int:
+    """The kernel's block extent for ``rows`` rows (or columns): Triton blocks are powers of
+    two, here at least 16."""
+    return max(16, 1 << (rows - 1).bit_length())
+
+
 def _num_warps(rows: int, cols: int) -> int:
     """Triton warps per program of the Gram–Schmidt kernel: ~32 values of the (rows, cols)
     row block per thread."""
@@ -344,8 +350,7 @@ def gram_schmidt_pallas(Rn: jax.Array, rank_tol: float, interpret: bool = False,
     from jax.experimental import pallas as pl
 
     r, n = Rn.shape
-    N = max(16, 1 << (n - 1).bit_length())  # Triton blocks: powers of two
-    Rp = max(16, 1 << (r - 1).bit_length())
+    N, Rp = kernel_rows(n), kernel_rows(r)
     Rpad = jnp.zeros((Rp, N), Rn.dtype).at[:r, :n].set(Rn)
     sq, vec = jax.ShapeDtypeStruct((N, N), Rn.dtype), jax.ShapeDtypeStruct((N,), Rn.dtype)
     params = {}
