@@ -15,12 +15,13 @@ from hqp_jax import robot as robot_mod
 # (CascadeConfig.repair_iters: one loop body, lowered once and unrolled on a GPU) for the
 # fast-path configs, one ADMM kernel for ADMM;
 # the null spaces between levels are nullspace.py's Gram–Schmidt kernel in every config: level
-# 2's, and the regularization's, in two stages where it can be skipped when pinned (the
-# fast-path configs, cascade._level), so three there and two for ADMM)
+# 2's on the gathered frozen rows and on the full stack (cascade._frozen_null_basis), the
+# regularization's likewise, after a first stage of level 2's task rows where it can be
+# skipped when pinned (the fast-path configs, cascade._level): five there, four for ADMM)
 CONFIGS = {
-    "default": ({}, "kkt.py", 2, 3),  # kkt="sweep" on a GPU
-    "fused": ({"kkt": "fused"}, "active_set_kernel.py", 2, 3),  # the active-set step, one kernel
-    "admm": ({"qp": qp.ADMMSettings(grad="implicit")}, "qp_kernel.py", 1, 2),  # ADMM levels
+    "default": ({}, "kkt.py", 2, 5),  # kkt="sweep" on a GPU
+    "fused": ({"kkt": "fused"}, "active_set_kernel.py", 2, 5),  # the active-set step, one kernel
+    "admm": ({"qp": qp.ADMMSettings(grad="implicit")}, "qp_kernel.py", 1, 4),  # ADMM levels
 }
 
 
