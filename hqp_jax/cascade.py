@@ -353,7 +353,7 @@ class _Layout(NamedTuple):
 
 
 def _layout(config: CascadeConfig, terms: Terms, bounds: Bounds, L: jax.Array,
-            Minv: jax.Array) -> _Layout:
+            Lit: jax.Array, Minv: jax.Array) -> _Layout:
     n = terms.M.shape[0]
     h, M = terms.h, terms.M
     eye = jnp.eye(n, dtype=M.dtype)
@@ -368,8 +368,7 @@ def _layout(config: CascadeConfig, terms: Terms, bounds: Bounds, L: jax.Array,
         if config.rhqp_coordinates == "torque":
             T, MinvT = eye, Minv
         elif config.rhqp_coordinates == "cholesky":
-            T = L
-            MinvT = jax.scipy.linalg.solve_triangular(L.T, eye, lower=False)
+            T, MinvT = L, Lit  # M⁻¹ L = L⁻ᵀ
         else:
             T, MinvT = M, eye
         C = [T]
@@ -750,22 +749,26 @@ def solve(
     # Every formulation factors M (M⁻¹, the Cholesky coordinates): a finite M that is not
     # positive definite (a corrupted model or state) is rejected like non-finite input.
     # This is the step's only factorization of M (M = L Lᵀ): M⁻¹, the Cholesky coordinates
-    # and the returned q̈ all reuse it.
-    L = jnp.linalg.cholesky(safe_terms.M)
-    pd = jnp.all(jnp.isfinite(L))
+    # and the returned q̈ all reuse it. The producer's (Terms.L: MJX's, which the physics step
+    # factored already) is used after a check that it factors this M.
+    L, pd = _factor(safe_terms)
     ok = finite & ordered & pd & (weighted | ~finite)
     # A rejected M may be singular: keep the solve well defined, the result is discarded.
     eye = jnp.eye(nv, dtype=terms.M.dtype)
     M = jnp.where(ok, safe_terms.M, eye)
     L = jnp.where(ok, L, eye)
     safe_terms = safe_terms._replace(M=M)
-    Minv = jax.scipy.linalg.cho_solve((L, True), eye)
+    # The step's only triangular solve: L⁻ᵀ = M⁻¹ L (the Cholesky coordinates' M⁻¹T), then
+    # M⁻¹ = L⁻ᵀ L⁻¹ and the returned q̈ as matrix products (on a GPU fused, where two
+    # triangular solves per M⁻¹ and per q̈ are library calls of their own).
+    Lit = jax.scipy.linalg.solve_triangular(L.T, eye, lower=False)
+    Minv = Lit @ Lit.T
     Minv = 0.5 * (Minv + Minv.T)
     if config.formulation == "osf":
         tau_c, info_levels, new_state = _osf(safe_terms, safe_levels, Minv), (), state
     else:
         tau_c, info_levels, new_state = _hierarchy(
-            config, safe_terms, safe_levels, safe_bounds, state, L, Minv
+            config, safe_terms, safe_levels, safe_bounds, state, L, Lit, Minv
         )
     fallback = fallback_torque(config, terms, user_bounds)
     lo = jnp.minimum(safe_bounds.tau_min, safe_bounds.tau_max)
@@ -774,7 +777,7 @@ def solve(
     solved = jnp.all(jnp.isfinite(tau_c))
     clip = jnp.where(solved, jnp.max(jnp.abs(tau_clip - tau_c)), 0.0)
     tau = jnp.where(ok & solved, tau_clip, fallback)
-    qdd = jax.scipy.linalg.cho_solve((L, True), tau - safe_terms.h)
+    qdd = Lit @ (Lit.T @ (tau - safe_terms.h))
     status = jnp.where(clip > config.clip_tol, CLIPPED, OK)
     for li in info_levels:
         status |= jnp.where(li.status == qpsolve.SOLVED, OK, QP_NOT_SOLVED)
@@ -800,10 +803,37 @@ def solve(
     return tau, info, new_state
 
 
-def _hierarchy(config, terms, levels, bounds, state, L, Minv):
-    """The task levels and the regularization; ``L`` the lower Cholesky factor of M, ``Minv``
-    its inverse."""
-    lay = _layout(config, terms, bounds, L, Minv)
+def _factor(terms: Terms) -> tuple[jax.Array, jax.Array]:
+    """``(L, ok)``: the lower Cholesky factor of ``terms.M`` (symmetric, finite) and whether M
+    is positive definite.
+
+    ``terms.L`` where given and it factors M: its lower triangle L̃ with a positive diagonal
+    and ``max|L̃ (L̃ᵀ v) − M v| ≤ 100 · nv · ε · max(1, max|diag M|) · max|v|`` for the fixed
+    probe ``v_i = 1 + i / nv`` (a correct factor's round-off is ~nv · ε · max|M| · |v|). The
+    Cholesky factor is the only lower-triangular one with a positive diagonal, and a factor
+    of another M (stale, or M edited after it was taken) misses on ``v`` unless ``ΔM v = 0``,
+    which no perturbation of a single entry and no generic one satisfies. Two matrix-vector
+    products where the full ``L Lᵀ − M`` would cost a matrix product: fused into the input
+    checks on a GPU, the full product took 6.6 ns per env-step (H200, session 32), more than
+    the factorization it saves (5.7)."""
+    if terms.L is None:
+        L = jnp.linalg.cholesky(terms.M)
+        return L, jnp.all(jnp.isfinite(L))
+    M = terms.M
+    L = jnp.tril(terms.L)
+    n = M.shape[0]
+    v = 1.0 + jnp.arange(n, dtype=M.dtype) / n
+    tol = 100.0 * n * float(jnp.finfo(M.dtype).eps) * (2.0 - 1.0 / n) * jnp.maximum(
+        1.0, jnp.max(jnp.abs(jnp.diagonal(M))))  # max|v| = 2 − 1/n
+    ok = (jnp.all(jnp.isfinite(L)) & jnp.all(jnp.diagonal(L) > 0)
+          & (jnp.max(jnp.abs(L @ (L.T @ v) - M @ v)) <= tol))
+    return L, ok
+
+
+def _hierarchy(config, terms, levels, bounds, state, L, Lit, Minv):
+    """The task levels and the regularization; ``L`` the lower Cholesky factor of M, ``Lit``
+    its inverse transpose L⁻ᵀ, ``Minv`` = M⁻¹."""
+    lay = _layout(config, terms, bounds, L, Lit, Minv)
     x = jnp.zeros(lay.n_x, terms.M.dtype)
     pins = []  # rows kept by lower levels (normalized later)
     task_rows = 0  # how many of them are task (and equality) rows: static

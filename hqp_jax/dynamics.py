@@ -42,6 +42,15 @@ class Terms(NamedTuple):
         pos: (nf, 3) frame origins in world [m].
         rot: (nf, 3, 3) frame orientations ``R_wf`` (columns are the frame axes in world).
         vel: (nf, 6) frame twists ``J q̇`` (linear, angular) [m/s, rad/s].
+        L: optional (nv, nv) lower Cholesky factor of M (``M = L Lᵀ``), where the producer
+            has it already: MJX's smooth stages factor M for the physics step
+            (:func:`terms_from_mjx_data` with ``factor=True``). The cascade then uses it
+            instead of factoring M again, once it has checked that it is lower triangular with
+            a positive diagonal and that ``L Lᵀ v = M v`` to ``100 · nv · ε · max(1,
+            max|diag M|) · max|v|`` on a fixed probe v (:func:`hqp_jax.cascade._factor`): a
+            factor of another M (a stale one, or M edited after the factor was taken) is
+            rejected as an invalid model, never used.
+            ``None`` (the default): the cascade factors M itself.
     """
 
     q: jax.Array
@@ -53,6 +62,7 @@ class Terms(NamedTuple):
     pos: jax.Array
     rot: jax.Array
     vel: jax.Array
+    L: jax.Array | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -174,14 +184,21 @@ def _frame_masks(robot: Robot) -> np.ndarray:
 
 
 @precision.highest
-def terms_from_mjx_data(robot: Robot, mx: mjx.Model, d: mjx.Data) -> Terms:
+def terms_from_mjx_data(robot: Robot, mx: mjx.Model, d: mjx.Data, factor: bool = False
+                        ) -> Terms:
     """Assemble :class:`Terms` from MJX data on which :func:`smooth_stages` has run.
+
+    ``factor``: ``d`` also holds MJX's factor of M (``mjx.fwd_position`` ran, as in
+    :func:`hqp_jax.sim.smooth`): pass it on as ``Terms.L`` (dense mass matrices, where MJX's
+    ``qLD`` is the upper Cholesky factor Lᵀ; a sparse model's is an LᵀDL factorization in
+    MuJoCo's sparse layout, which is not passed on).
 
     ``J̇`` of a point p on body b (MuJoCo ``mj_jacDot``): with ``c`` the subtree COM of b's
     root, ``o = p − c`` and the body's COM-based twist ``(ω_b, v_b)``, column i is
     ``ċdof_i,lin + ċdof_i,ang × o + cdof_i,ang × (v_b − o × ω_b)`` (linear) and
     ``ċdof_i,ang`` (angular), for the dofs that move b.
     """
+    nv = mx.nv
     masks = jnp.asarray(_frame_masks(robot), dtype=d.qvel.dtype)  # (nf, nv)
     sites = np.asarray(robot.frame_sites)
     bodies = np.asarray(robot.frame_bodies)
@@ -213,6 +230,7 @@ def terms_from_mjx_data(robot: Robot, mx: mjx.Model, d: mjx.Data) -> Terms:
         pos=pos,
         rot=rot,
         vel=J @ d.qvel,
+        L=d._impl.qLD.T if factor and d._impl.qLD.shape == (nv, nv) else None,
     )
 
 

@@ -482,7 +482,7 @@ class ReachEnv:
             d, cstate = carry
 
             def policy(d_s):
-                terms = dynamics.terms_from_mjx_data(ctrl.robot, mx, d_s)
+                terms = dynamics.terms_from_mjx_data(ctrl.robot, mx, d_s, factor=True)
                 tau, info, new_state = ctrl.control(terms, params, cstate)
                 return tau, (info, new_state)
 

@@ -141,7 +141,7 @@ def terms_at(robot, q, qd) -> dynamics.Terms:
     d.qvel[:] = qd
     with np.errstate(invalid="ignore", over="ignore"):  # NaN / inf propagate, as they should
         t = dynamics.mujoco_terms(robot, d)
-    return dynamics.Terms(*(np.array(a, np.float64) for a in t))
+    return jax.tree.map(lambda a: np.array(a, np.float64), t)
 
 
 def make_params(ctrl, terms, offset=None, kp=controller.PAPER_KP, kv=controller.PAPER_KV,

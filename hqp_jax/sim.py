@@ -432,7 +432,7 @@ def rollout(
 
         def policy(d_s):
             with jax.named_scope("hqp.terms"):
-                terms = terms_from_mjx_data(ctrl.robot, mx, d_s)
+                terms = terms_from_mjx_data(ctrl.robot, mx, d_s, factor=True)
             tau, info, new_state = ctrl.control(terms, p, cstate)
             return tau, (terms, info, new_state)
 

@@ -36,6 +36,9 @@ def test_mjx_matches_c_mujoco_on_random_states():
     for i in range(len(q)):
         tc = c_terms(q[i], qd[i])
         for name in tc._fields:
+            if getattr(tc, name) is None:  # L: neither producer has it here
+                assert getattr(tj, name) is None, name
+                continue
             a, b = getattr(tj, name)[i], getattr(tc, name)
             assert a.shape == b.shape, name
             scale = max(1.0, np.max(np.abs(b)))
