@@ -56,7 +56,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hqp_jax import checks, ipm, kkt, nullspace, precision
+from hqp_jax import batchwise, checks, ipm, kkt, nullspace, precision
 from hqp_jax import qp as qpsolve
 from hqp_jax.dynamics import Terms
 from hqp_jax.tasks import TaskRows
@@ -953,7 +953,7 @@ def _level(config, settings, batch, pins, task_rows: int, n_x: int, prior, x0, m
         return (*_unless_pinned(True, batch.axis, f, x0, m, lambda x: solve(x, Z)), f, Q, kept)
 
     pinned = (*_pinned(x0, m), f1, b1.Q, b1.kept)
-    x, sol, n_free, Q, kept = _where_free(batch.axis, f1, rest, pinned)
+    x, sol, n_free, Q, kept = batchwise.where_needed(f1 > 0, batch.axis, rest, pinned)
     return x, sol, n_free, nullspace.RowBasis(Q, kept, R.shape[0])
 
 
@@ -987,17 +987,10 @@ def _frozen_null_basis(config, compact: bool, axis, pins, n_x: int, prior):
     live = jnp.any(F != 0, axis=1)
     idx = jnp.nonzero(live, size=capacity, fill_value=m)[0]  # m: the zero row appended below
     Fc = jnp.concatenate([F, jnp.zeros((1, n_x), F.dtype)])[idx]
-    over = jax.lax.pmax((jnp.sum(live) > capacity).astype(jnp.int32), axis) > 0
+    over = batchwise.any_env(jnp.sum(live) > capacity, axis)
     Z, f, Q, kept = jax.lax.cond(over, lambda: run(R),
                                  lambda: run(jnp.concatenate([*pins[:-1], Fc])))
     return Z, f, nullspace.RowBasis(Q, kept, R.shape[0])
-
-
-def _where_free(axis, n_free, run, pinned):
-    """``run()`` for the whole ``axis`` batch only on steps where some env has ``n_free > 0``
-    (one decision per step); each env with ``n_free = 0`` takes ``pinned`` either way."""
-    any_free = jax.lax.pmax((n_free > 0).astype(jnp.int32), axis) > 0
-    return _where(n_free > 0, jax.lax.cond(any_free, run, lambda: pinned), pinned)
 
 
 def _where(pred, a, b):
@@ -1019,7 +1012,7 @@ def _unless_pinned(skip: bool, axis, n_free, x0, m: int, solve):
     ``n_free > 0``, each pinned env taking :func:`_pinned` (see :func:`_level`)."""
     if not skip:
         return solve(x0)
-    return _where_free(axis, n_free, lambda: solve(x0), _pinned(x0, m))
+    return batchwise.where_needed(n_free > 0, axis, lambda: solve(x0), _pinned(x0, m))
 
 
 def _frozen(config, y, Cx, lo, hi, eq):

@@ -227,7 +227,7 @@ class RealtimeController:
         """Compute C MuJoCo terms of ``data`` and copy them into the input buffer."""
         terms = dynamics.mujoco_terms(self.robot, data, self._buf, self.passive)
         x, o = self._x, self._offsets
-        for i, a in enumerate(terms):
+        for i, a in enumerate(terms[:9]):  # the packed arrays; no factor L from C MuJoCo
             x[o[i]:o[i + 1]] = a.ravel()
         x[-1] = data.time if t is None else t
         return x

@@ -46,7 +46,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from mujoco import mjx
 
-from hqp_jax import cascade, checks, scenarios, tasks
+from hqp_jax import batchwise, cascade, checks, scenarios, tasks
 from hqp_jax import native as native_kernels
 from hqp_jax.controller import Controller, Params, paper_controller
 from hqp_jax.dynamics import Terms, fwd_velocity, terms_from_mjx_data
@@ -277,9 +277,7 @@ def constrained_acc(mx: mjx.Model, d: mjx.Data, axis: str | None = None) -> mjx.
     if axis is None:  # the branch is this instance's own
         out = jax.lax.cond(free, lambda _: skip, solved, d)
     else:  # one branch for the batch; each env then takes its own value
-        any_engaged = jax.lax.pmax((~free).astype(jnp.int32), axis) > 0
-        out = jax.lax.cond(any_engaged, solved, lambda _: skip, d)
-        out = jax.tree.map(lambda a, b: jnp.where(free, a, b), skip, out)
+        out = batchwise.where_needed(~free, axis, lambda: solved(d), skip)
     qacc, qfrc, force = out
     return d.tree_replace({"qacc": qacc, "qfrc_constraint": qfrc, "_impl.efc_force": force})
 
