@@ -199,6 +199,7 @@ def terms_from_mjx_data(robot: Robot, mx: mjx.Model, d: mjx.Data, factor: bool =
     ``ċdof_i,ang`` (angular), for the dofs that move b.
     """
     nv = mx.nv
+    qLD = getattr(d._impl, "qLD", None) if factor else None  # MJX's JAX implementation only
     masks = jnp.asarray(_frame_masks(robot), dtype=d.qvel.dtype)  # (nf, nv)
     sites = np.asarray(robot.frame_sites)
     bodies = np.asarray(robot.frame_bodies)
@@ -230,7 +231,7 @@ def terms_from_mjx_data(robot: Robot, mx: mjx.Model, d: mjx.Data, factor: bool =
         pos=pos,
         rot=rot,
         vel=J @ d.qvel,
-        L=d._impl.qLD.T if factor and d._impl.qLD.shape == (nv, nv) else None,
+        L=qLD.T if qLD is not None and qLD.shape == (nv, nv) else None,
     )
 
 

@@ -8,7 +8,8 @@ gathering the nonzero rows in their order changes nothing it computes: torques, 
 warm starts and gradients must be equal bit for bit. Torque limits scaled per env make level 1
 freeze 0–4 rows (all within level 2's capacity of 16 − 12 = 4: the gathered block runs) or, in
 one env, 5 (the whole batch takes the full stack on that step); a callback inside
-``cascade._null_basis`` records which stack ran.
+``cascade._null_basis`` records which stack ran. Each test compiles as few cascades as it can
+(~15 s each on the 2-core CI machine).
 """
 
 import jax
@@ -85,29 +86,22 @@ def _assert_equal(a, b):
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize("first_scale", [1.0, OVERFLOW], ids=["gathered", "overflow"])
 def test_same_as_the_full_stack(monkeypatch, first_scale):
-    problem = _problem(first_scale)
+    """Gathered: level 1 froze 0–4 rows in every env, and env 1's level 2 keeps one joint, so
+    the regularization's second stage runs too (level 2's 30 frozen rows after 57 prior rows,
+    on 16 gathered rows: 73 instead of 87). Overflow: one env froze 5, the full stacks ran."""
+    gathered = first_scale == 1.0
+    problem = _problem(first_scale, free_env=1 if gathered else None)
+    rows = _stacks(monkeypatch)
     outs = _run(True, problem)
+    monkeypatch.undo()
     n_active = np.asarray(outs[0][1].levels[0].n_active)
-    assert n_active.max() == (4 if first_scale == 1.0 else 5), n_active
-    rows = _stacks(monkeypatch)
-    outs = _run(True, problem)
-    # Level 2: 12 task rows + 4 gathered (16) or the full 12 + 30 (42).
-    assert (16 in rows, 42 in rows) == ((True, False) if first_scale == 1.0 else (False, True))
-    monkeypatch.undo()
+    assert n_active.max() == (4 if gathered else 5), n_active
     assert np.asarray(outs[1][1].levels[0].n_active).max() == n_active.max()
-    _assert_equal(outs, _run(False, problem))
-
-
-@pytest.mark.timeout(300)
-def test_second_stage_gathered(monkeypatch):
-    """Where one env's level 2 keeps one joint, the regularization's second stage (level 2's
-    30 frozen rows after 57 prior rows) runs on 16 gathered rows: 73 instead of 87."""
-    problem = _problem(free_env=1)
-    rows = _stacks(monkeypatch)
-    outs = _run(True, problem)
-    assert 73 in rows and 87 not in rows, rows
-    monkeypatch.undo()
-    assert np.asarray(outs[0][1].levels[2].n_free)[1] > 0
+    # Level 2: 12 task rows + 4 gathered (16) or the full 12 + 30 (42).
+    assert (16 in rows, 42 in rows) == ((True, False) if gathered else (False, True)), rows
+    if gathered:
+        assert np.asarray(outs[0][1].levels[2].n_free)[1] > 0
+        assert 73 in rows and 87 not in rows, rows
     _assert_equal(outs, _run(False, problem))
 
 
