@@ -1,11 +1,12 @@
-"""Random robot states for the batched tests: C MuJoCo terms stacked along a batch axis."""
+"""Helpers of the batched cascade tests: random robot states (C MuJoCo terms stacked along a
+batch axis) and the cascade vmapped over them under the named env axis."""
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from hqp_jax import dynamics
+from hqp_jax import cascade, dynamics, sim
 
 
 def random_terms(robot, rng: np.random.Generator, n: int, scale: float = 0.3):
@@ -20,3 +21,10 @@ def random_terms(robot, rng: np.random.Generator, n: int, scale: float = 0.3):
         d.qvel[:] = rng.normal(scale=scale, size=m.nv)
         out.append(jax.tree.map(np.copy, dynamics.mujoco_terms(robot, d)))
     return jax.tree.map(lambda *a: jnp.asarray(np.stack(a)), *out)
+
+
+def batched_solve(cfg: cascade.CascadeConfig):
+    """``cascade.solve`` vmapped over the env axis, named ``sim.BATCH_AXIS`` (what the batched
+    rollouts bind): ``f(terms, levels, bounds, state=None) -> (tau, info, state)``."""
+    return jax.vmap(lambda t, lv, b, s=None: cascade.solve(cfg, t, lv, b, s),
+                    axis_name=sim.BATCH_AXIS)

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from states import random_terms
+from states import batched_solve, random_terms
 
 from hqp_jax import cascade, controller, robot, sim, tasks
 
@@ -48,13 +48,9 @@ def _config(compact):
                                  compact_frozen=compact)
 
 
-def _solver(cfg):
-    return jax.vmap(lambda t, lv, b, s: cascade.solve(cfg, t, lv, b, s), axis_name=sim.BATCH_AXIS)
-
-
 def _run(compact, problem, steps=2):
     cfg = _config(compact)
-    f = jax.jit(_solver(cfg))
+    f = jax.jit(batched_solve(cfg))
     state = jax.vmap(lambda _: cascade.init_state(cfg, NV, [12, NV]))(jnp.arange(B))
     outs = []
     for _ in range(steps):  # a cold step, then a warm one from its state
@@ -116,7 +112,7 @@ def test_gradients_equal():
 
         def loss(b1):
             lv = (levels[0]._replace(b=b1), levels[1])
-            return jnp.sum(_solver(cfg)(terms, lv, bounds, state)[0])
+            return jnp.sum(batched_solve(cfg)(terms, lv, bounds, state)[0])
 
         return jax.jit(jax.grad(loss))(levels[0].b)
 

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from states import random_terms
+from states import batched_solve, random_terms
 
 from hqp_jax import cascade, controller, robot, sim, tasks
 
@@ -45,8 +45,7 @@ def _run(skip, problem, null_space="auto", steps=2):
     terms, levels, bounds = problem
     cfg = cascade.CascadeConfig(batch_axis=sim.BATCH_AXIS, skip_pinned=skip,
                                 null_space=null_space)
-    f = jax.jit(jax.vmap(lambda t, lv, b, s: cascade.solve(cfg, t, lv, b, s),
-                         axis_name=sim.BATCH_AXIS))
+    f = jax.jit(batched_solve(cfg))
     state = jax.vmap(lambda _: cascade.init_state(cfg, NV, [12, NV]))(jnp.arange(B))
     outs = []
     for _ in range(steps):  # a cold step, then a warm one from its state
@@ -136,8 +135,7 @@ def test_gradient_through_skipped_level(free_envs, null_space="gram_schmidt"):
 
         def loss(b1, b2):
             lv = (levels[0]._replace(b=b1), levels[1]._replace(b=b2))
-            tau = jax.vmap(lambda t, l, b: cascade.solve(cfg, t, l, b)[0],
-                           axis_name=sim.BATCH_AXIS)(terms, lv, bounds)
+            tau = batched_solve(cfg)(terms, lv, bounds)[0]
             return jnp.sum(tau * wts)
 
         return jax.jit(jax.grad(loss, argnums=(0, 1)))(levels[0].b, levels[1].b)
