@@ -23,5 +23,9 @@ def any_env(pred: jax.Array, axis: str) -> jax.Array:
 def where_needed(pred: jax.Array, axis: str, run, other):
     """Per env ``run()`` where ``pred``, else the pytree ``other``; ``run()`` (returning the same
     structure) executes, for the whole batch, only on steps where some env has ``pred``."""
-    out = jax.lax.cond(any_env(pred, axis), run, lambda: other)
-    return jax.tree.map(lambda a, b: jnp.where(pred, a, b), out, other)
+    return select(pred, jax.lax.cond(any_env(pred, axis), run, lambda: other), other)
+
+
+def select(pred: jax.Array, a, b):
+    """Per env: the pytree ``a`` where ``pred`` (a per-env scalar), else ``b``."""
+    return jax.tree.map(lambda u, v: jnp.where(pred, u, v), a, b)

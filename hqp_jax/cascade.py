@@ -930,7 +930,6 @@ def _level(config, settings, batch, pins, task_rows: int, n_x: int, prior, x0, m
     if not pins:  # the first level: the whole space
         Z, n_free, basis = _null_basis(config, jnp.zeros((0, n_x), dtype), n_x, prior)
         return (*solve(x0, Z), n_free, basis)
-    R = jnp.concatenate(pins)
     # Only where the task rows alone can fill the space. Elsewhere (the paper's level 2, below
     # level 1's 12 task rows) only frozen bound rows can pin a level, rarely, while the
     # decision and its per-env selects are paid on every step: level 2's own scope held 9.1 ns
@@ -949,12 +948,12 @@ def _level(config, settings, batch, pins, task_rows: int, n_x: int, prior, x0, m
 
     def rest():  # the frozen rows, then the level
         Z, f, b = _frozen_null_basis(config, compact, batch.axis, pins, n_x, b1)
-        Z, f, Q, kept = _where(f1 > 0, (Z, f, b.Q, b.kept), first_stage)
+        Z, f, Q, kept = batchwise.select(f1 > 0, (Z, f, b.Q, b.kept), first_stage)
         return (*_unless_pinned(True, batch.axis, f, x0, m, lambda x: solve(x, Z)), f, Q, kept)
 
     pinned = (*_pinned(x0, m), f1, b1.Q, b1.kept)
     x, sol, n_free, Q, kept = batchwise.where_needed(f1 > 0, batch.axis, rest, pinned)
-    return x, sol, n_free, nullspace.RowBasis(Q, kept, R.shape[0])
+    return x, sol, n_free, nullspace.RowBasis(Q, kept, sum(p.shape[0] for p in pins))
 
 
 def _frozen_null_basis(config, compact: bool, axis, pins, n_x: int, prior):
@@ -991,11 +990,6 @@ def _frozen_null_basis(config, compact: bool, axis, pins, n_x: int, prior):
     Z, f, Q, kept = jax.lax.cond(over, lambda: run(R),
                                  lambda: run(jnp.concatenate([*pins[:-1], Fc])))
     return Z, f, nullspace.RowBasis(Q, kept, R.shape[0])
-
-
-def _where(pred, a, b):
-    """Per env: the pytree ``a`` where ``pred`` (a scalar), else ``b``."""
-    return jax.tree.map(lambda u, v: jnp.where(pred, u, v), a, b)
 
 
 def _pinned(x0, m: int):

@@ -40,7 +40,7 @@ _control = jax.jit(CTRL.control)
 
 
 def _run(terms):
-    params = CTRL.default_params(terms._replace(L=None))
+    params = CTRL.default_params(terms)
     return _control(terms, params, CTRL.init_state())
 
 
@@ -75,7 +75,7 @@ def test_same_solve_as_without_the_factor():
 def test_a_factor_of_another_m_is_rejected():
     t = _terms(*_state(0))
     other = _terms(*_state(1))
-    params = CTRL.default_params(t._replace(L=None))
+    params = CTRL.default_params(t)
     lo, hi = np.asarray(params.bounds.tau_min), np.asarray(params.bounds.tau_max)
     stale = t._replace(L=other.L)
     edited = t._replace(M=t.M * 1.001)  # M changed after its factor was taken
@@ -107,7 +107,7 @@ def test_rollout_uses_the_factor(monkeypatch):
     monkeypatch.setattr(cascade, "_factor", recorded)
 
     def run():
-        params = CTRL.default_params(_terms(q0, qd0)._replace(L=None))
+        params = CTRL.default_params(_terms(q0, qd0))
         return jax.jit(lambda: sim.rollout(CTRL, MX, q0, qd0, params, 20, traces=("qpos", "tau")))()
 
     with_factor = run()
