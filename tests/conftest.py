@@ -65,6 +65,7 @@ jax.config.update("jax_numpy_dtype_promotion", "standard")
 _BG_DIR = tempfile.mkdtemp(prefix="hqp_jax_test_background_")
 _CHILD = os.environ.get("HQP_JAX_OFFLOADED") == "1"  # run offload-marked tests in-process
 _ROOT = pathlib.Path(__file__).resolve().parent.parent
+_OFFLOAD_TIMES: dict[str, float] = {}  # nodeid -> the child pytest's time for it [s]
 
 
 def pytest_configure(config):
@@ -131,6 +132,7 @@ def _offload_job(nodeids, timeout):
                         break
                 if kind == "passed" or nodeid not in outcomes:  # call over teardown error
                     outcomes[nodeid] = (kind, text)
+                _OFFLOAD_TIMES[nodeid] = float(case.get("time") or 0.0)
         return outcomes
 
     return run
@@ -173,6 +175,10 @@ def pytest_terminal_summary(terminalreporter):
         terminalreporter.write_sep("=", "background jobs (wall time; start after the first)")
         for name, (t0, t1) in background.WALL.items():
             terminalreporter.write_line(f"{t1 - t0:8.2f}s  {name}  (+{t0 - t_first:.0f} s)")
+    if _OFFLOAD_TIMES:  # the stand-ins' own durations are only their wait for the child
+        terminalreporter.write_sep("=", "offloaded tests (the child pytest's time per test)")
+        for nodeid, t in sorted(_OFFLOAD_TIMES.items(), key=lambda kv: -kv[1]):
+            terminalreporter.write_line(f"{t:8.2f}s  {nodeid}")
 
 
 def pytest_sessionfinish(session, exitstatus):
