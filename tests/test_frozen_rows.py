@@ -48,15 +48,21 @@ def _config(compact):
                                  compact_frozen=compact)
 
 
-def _run(compact, problem, steps=2):
+def _runner(compact, steps=2):
+    """``run(problem) -> [(tau, info, state)] * steps``: one jitted batched cascade for every
+    problem of the same shapes, so a test compiles each configuration once."""
     cfg = _config(compact)
     f = jax.jit(batched_solve(cfg))
-    state = jax.vmap(lambda _: cascade.init_state(cfg, NV, [12, NV]))(jnp.arange(B))
-    outs = []
-    for _ in range(steps):  # a cold step, then a warm one from its state
-        tau, info, state = f(*problem, state)
-        outs.append((tau, info, state))
-    return outs
+
+    def run(problem):
+        state = jax.vmap(lambda _: cascade.init_state(cfg, NV, [12, NV]))(jnp.arange(B))
+        outs = []
+        for _ in range(steps):  # a cold step, then a warm one from its state
+            tau, info, state = f(*problem, state)
+            outs.append((tau, info, state))
+        return jax.block_until_ready(outs)  # and every callback inside has run
+
+    return run
 
 
 def _stacks(monkeypatch):
@@ -80,25 +86,31 @@ def _assert_equal(a, b):
 
 
 @pytest.mark.timeout(300)
-@pytest.mark.parametrize("first_scale", [1.0, OVERFLOW], ids=["gathered", "overflow"])
-def test_same_as_the_full_stack(monkeypatch, first_scale):
+def test_same_as_the_full_stack(monkeypatch):
     """Gathered: level 1 froze 0–4 rows in every env, and env 1's level 2 keeps one joint, so
     the regularization's second stage runs too (level 2's 30 frozen rows after 57 prior rows,
-    on 16 gathered rows: 73 instead of 87). Overflow: one env froze 5, the full stacks ran."""
-    gathered = first_scale == 1.0
-    problem = _problem(first_scale, free_env=1 if gathered else None)
+    on 16 gathered rows: 73 instead of 87). Overflow: one env froze 5, the full stacks ran.
+    Both through the same two compiled cascades (the stacks' branches are chosen at run time)."""
     rows = _stacks(monkeypatch)
-    outs = _run(True, problem)
-    monkeypatch.undo()
-    n_active = np.asarray(outs[0][1].levels[0].n_active)
-    assert n_active.max() == (4 if gathered else 5), n_active
-    assert np.asarray(outs[1][1].levels[0].n_active).max() == n_active.max()
-    # Level 2: 12 task rows + 4 gathered (16) or the full 12 + 30 (42).
-    assert (16 in rows, 42 in rows) == ((True, False) if gathered else (False, True)), rows
-    if gathered:
-        assert np.asarray(outs[0][1].levels[2].n_free)[1] > 0
-        assert 73 in rows and 87 not in rows, rows
-    _assert_equal(outs, _run(False, problem))
+    run_compact = _runner(True)
+    run_full = None
+    for gathered in (True, False):
+        problem = (_problem(1.0, free_env=1) if gathered else _problem(OVERFLOW))
+        r0 = len(rows)
+        outs = run_compact(problem)  # compiled (with the callback) on the first problem
+        ran = rows[r0:]
+        n_active = np.asarray(outs[0][1].levels[0].n_active)
+        assert n_active.max() == (4 if gathered else 5), n_active
+        assert np.asarray(outs[1][1].levels[0].n_active).max() == n_active.max()
+        # Level 2: 12 task rows + 4 gathered (16) or the full 12 + 30 (42).
+        assert (16 in ran, 42 in ran) == ((True, False) if gathered else (False, True)), ran
+        if gathered:
+            assert np.asarray(outs[0][1].levels[2].n_free)[1] > 0
+            assert 73 in ran and 87 not in ran, ran
+        if run_full is None:
+            monkeypatch.undo()  # the oracle without the callback
+            run_full = _runner(False)
+        _assert_equal(outs, run_full(problem))
 
 
 @pytest.mark.timeout(300)

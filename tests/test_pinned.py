@@ -41,17 +41,24 @@ def _problem(seed, free_envs=()):
     return terms, levels, params.bounds
 
 
-def _run(skip, problem, null_space="auto", steps=2):
-    terms, levels, bounds = problem
+def _runner(skip, null_space="auto", steps=2):
+    """``run(problem) -> [(tau, info, state)] * steps``: one jitted batched cascade for every
+    problem of the same shapes (the problems differ only in their values), so a test compiles
+    each configuration once."""
     cfg = cascade.CascadeConfig(batch_axis=sim.BATCH_AXIS, skip_pinned=skip,
                                 null_space=null_space)
     f = jax.jit(batched_solve(cfg))
-    state = jax.vmap(lambda _: cascade.init_state(cfg, NV, [12, NV]))(jnp.arange(B))
-    outs = []
-    for _ in range(steps):  # a cold step, then a warm one from its state
-        tau, info, state = f(terms, levels, bounds, state)
-        outs.append((tau, info, state))
-    return outs
+
+    def run(problem):
+        terms, levels, bounds = problem
+        state = jax.vmap(lambda _: cascade.init_state(cfg, NV, [12, NV]))(jnp.arange(B))
+        outs = []
+        for _ in range(steps):  # a cold step, then a warm one from its state
+            tau, info, state = f(terms, levels, bounds, state)
+            outs.append((tau, info, state))
+        return jax.block_until_ready(outs)  # and every callback inside has run
+
+    return run
 
 
 def _assert_equal(a, b, exact=True):
@@ -80,27 +87,31 @@ def _count(monkeypatch, name):
 
 @pytest.mark.timeout(600)
 @pytest.mark.parametrize("null_space", ["eigh", "gram_schmidt"])
-@pytest.mark.parametrize("free_envs", [(), (2,)], ids=["all_pinned", "one_free"])
-def test_skipped_level_equals_solved_level(monkeypatch, free_envs, null_space):
-    problem = _problem(0, free_envs)
+def test_skipped_level_equals_solved_level(monkeypatch, null_space):
+    """Every env pinned, then env 2 free, through the same two compiled cascades."""
     calls = _count(monkeypatch, "_reduced_solve")
     bases = _count(monkeypatch, "_null_basis")
-    ref = _run(False, problem, null_space)
-    solved, based = len(calls), len(bases)
-    out = _run(True, problem, null_space)
-    skipped = solved - (len(calls) - solved)
-    _assert_equal(out, ref, exact=null_space == "eigh" or not free_envs)
-    # Null spaces per step: level 1's, level 2's, the regularization's; with Gram–Schmidt the
-    # regularization's in two stages, the second only where some env is free.
-    extra = (len(bases) - based) - based
-    assert extra == (0 if null_space == "eigh" else (0 if not free_envs else 2)), extra
-    reg = out[-1][1].levels[-1]
-    n_free = np.asarray(reg.n_free)
-    assert (n_free[list(free_envs)] > 0).all() and (np.delete(n_free, free_envs) == 0).all()
-    assert np.asarray(out[-1][1].status == cascade.OK).all()
-    # Of the 3 level solves of each of the 2 steps, the regularization's was skipped on both
-    # when every env was pinned, on neither when one was free.
-    assert skipped == (2 if not free_envs else 0) * solved // 6, (solved, len(calls))
+    run_ref, run_skip = _runner(False, null_space), _runner(True, null_space)
+    for free_envs in [(), (2,)]:
+        problem = _problem(0, free_envs)
+        c0, b0 = len(calls), len(bases)
+        ref = run_ref(problem)
+        solved, based = len(calls) - c0, len(bases) - b0
+        c1, b1 = len(calls), len(bases)
+        out = run_skip(problem)
+        skipped = solved - (len(calls) - c1)
+        _assert_equal(out, ref, exact=null_space == "eigh" or not free_envs)
+        # Null spaces per step: level 1's, level 2's, the regularization's; with Gram–Schmidt
+        # the regularization's in two stages, the second only where some env is free.
+        extra = (len(bases) - b1) - based
+        assert extra == (0 if null_space == "eigh" or not free_envs else 2), (free_envs, extra)
+        reg = out[-1][1].levels[-1]
+        n_free = np.asarray(reg.n_free)
+        assert (n_free[list(free_envs)] > 0).all() and (np.delete(n_free, free_envs) == 0).all()
+        assert np.asarray(out[-1][1].status == cascade.OK).all()
+        # Of the 3 level solves of each of the 2 steps, the regularization's was skipped on
+        # both when every env was pinned, on neither when one was free.
+        assert skipped == (2 if not free_envs else 0) * solved // 6, (free_envs, solved)
 
 
 @pytest.mark.timeout(300)
@@ -122,26 +133,27 @@ def test_config_validation():
 
 
 @pytest.mark.timeout(600)
-@pytest.mark.parametrize("free_envs", [(), (2,)], ids=["all_pinned", "one_free"])
-def test_gradient_through_skipped_level(free_envs, null_space="gram_schmidt"):
+def test_gradient_through_skipped_level(null_space="gram_schmidt"):
     """d(Σ τ·w)/d(b₁, b₂) through the skipped, two-stage levels (Gram–Schmidt: both
-    conditionals) equals the plain one to 1e-8 (relative to 1 + |value|)."""
-    terms, levels, bounds = _problem(3, free_envs)
+    conditionals) equals the plain one to 1e-8 (relative to 1 + |value|), every env pinned and
+    env 2 free (the same two compiled gradients for both)."""
     wts = jnp.asarray(np.random.default_rng(7).normal(size=(B, NV)))
 
-    def grad(skip):
+    def grad_fn(skip):
         cfg = cascade.CascadeConfig(batch_axis=sim.BATCH_AXIS, skip_pinned=skip,
                                     null_space=null_space)
 
-        def loss(b1, b2):
+        def loss(b1, b2, terms, levels, bounds):
             lv = (levels[0]._replace(b=b1), levels[1]._replace(b=b2))
-            tau = batched_solve(cfg)(terms, lv, bounds)[0]
-            return jnp.sum(tau * wts)
+            return jnp.sum(batched_solve(cfg)(terms, lv, bounds)[0] * wts)
 
-        return jax.jit(jax.grad(loss, argnums=(0, 1)))(levels[0].b, levels[1].b)
+        return jax.jit(jax.grad(loss, argnums=(0, 1)))
 
-    ref, out = grad(False), grad(True)
-    for g, r in zip(out, ref, strict=True):
-        g, r = np.asarray(g), np.asarray(r)
-        assert np.all(np.isfinite(g)) and np.abs(r).max() > 0
-        np.testing.assert_array_less(np.abs(g - r), 1e-8 * (1.0 + np.abs(r)))
+    g_ref, g_skip = grad_fn(False), grad_fn(True)
+    for free_envs in [(), (2,)]:
+        terms, levels, bounds = _problem(3, free_envs)
+        args = (levels[0].b, levels[1].b, terms, levels, bounds)
+        for g, r in zip(g_skip(*args), g_ref(*args), strict=True):
+            g, r = np.asarray(g), np.asarray(r)
+            assert np.all(np.isfinite(g)) and np.abs(r).max() > 0, free_envs
+            np.testing.assert_array_less(np.abs(g - r), 1e-8 * (1.0 + np.abs(r)))
