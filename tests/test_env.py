@@ -95,7 +95,7 @@ def test_brax_wrap_names_the_env_axis():
     np.testing.assert_array_equal(np.asarray(out), [6.0, 6.0, 6.0])
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(300)
 def test_default_controller_compacts_only_under_the_named_axis():
     """ReachEnv()'s default controller has ``batch_axis=sim.BATCH_AXIS``. Its step traces a
     different program from the plain controller's under a vmap with that axis name (the
@@ -108,15 +108,20 @@ def test_default_controller_compacts_only_under_the_named_axis():
     rob = e.ctrl.robot
     plain = env_mod.ReachEnv(ctrl=controller.paper_controller(rob, nullspace_joints=rob.dof_names),
                              config=cfg)
-    state = jax.vmap(e.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
-    act = jnp.zeros((2, e.action_size))
+    # Shapes only (an eager vmapped reset costs ~40 s of op-by-op dispatch on the CI box).
+    state = jax.eval_shape(jax.vmap(e.reset), jax.random.split(jax.random.PRNGKey(0), 2))
+    act = jax.ShapeDtypeStruct((2, e.action_size), jnp.zeros(()).dtype)
 
     def text(env, batching):
         return str(jax.make_jaxpr(batching(env.step))(state, act))
 
     named = lambda f: jax.vmap(f, axis_name=sim.BATCH_AXIS)
-    assert text(e, named) != text(plain, named)
-    assert text(e, jax.vmap) == text(plain, jax.vmap)
+    unnamed = text(e, jax.vmap)
+    assert unnamed == text(plain, jax.vmap)
+    # The plain controller has no batch axis, so its program cannot depend on the axis name:
+    # differing from the unnamed trace is differing from the plain controller's (3 traces of
+    # ~20 s each instead of 4).
+    assert text(e, named) != unnamed
 
 
 @pytest.mark.timeout(60)
