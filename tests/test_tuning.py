@@ -118,6 +118,7 @@ def _check_mode(name):
                                err_msg=name)
 
 
+@pytest.mark.offload  # ~2.5 min of compiling for the three: in the child pytest (conftest.py)
 @pytest.mark.timeout(400)
 @pytest.mark.parametrize("name", ["fast_path", "ipm_implicit", "native"])
 def test_three_level_cascade_step_gradient_matches_fd(name):
