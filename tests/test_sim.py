@@ -235,7 +235,8 @@ def test_constraint_solver_skipped_only_where_no_row_can_act():
     one = jax.jit(lambda q: sim.constrained_acc(mx, prepared(q)).qacc)
     batched = jax.jit(jax.vmap(lambda q: sim.constrained_acc(mx, prepared(q), sim.BATCH_AXIS).qacc,
                                axis_name=sim.BATCH_AXIS))
-    for qb in (qs, qs[np.array([0, 2])]):  # with and without an engaged env in the batch
+    # With and without an engaged env in the batch (the same batch size: one compile).
+    for qb in (qs, qs[np.array([0, 2, 0])]):
         out = np.asarray(batched(qb))
         for i in range(qb.shape[0]):
             np.testing.assert_allclose(out[i], np.asarray(one(qb[i])), rtol=0, atol=1e-12)
