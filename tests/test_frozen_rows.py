@@ -113,6 +113,7 @@ def test_same_as_the_full_stack(monkeypatch):
         _assert_equal(outs, run_full(problem))
 
 
+@pytest.mark.offload  # two gradient compiles, ~1 min: in the child pytest (conftest.py)
 @pytest.mark.timeout(300)
 def test_gradients_equal():
     """d Σ τ / d (level-1 targets) through the gathered null spaces."""
