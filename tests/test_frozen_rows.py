@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from states import batched_solve, random_terms
+from states import batched_runner, batched_solve, random_terms
 
 from hqp_jax import cascade, controller, robot, sim, tasks
 
@@ -48,21 +48,8 @@ def _config(compact):
                                  compact_frozen=compact)
 
 
-def _runner(compact, steps=2):
-    """``run(problem) -> [(tau, info, state)] * steps``: one jitted batched cascade for every
-    problem of the same shapes, so a test compiles each configuration once."""
-    cfg = _config(compact)
-    f = jax.jit(batched_solve(cfg))
-
-    def run(problem):
-        state = jax.vmap(lambda _: cascade.init_state(cfg, NV, [12, NV]))(jnp.arange(B))
-        outs = []
-        for _ in range(steps):  # a cold step, then a warm one from its state
-            tau, info, state = f(*problem, state)
-            outs.append((tau, info, state))
-        return jax.block_until_ready(outs)  # and every callback inside has run
-
-    return run
+def _runner(compact):
+    return batched_runner(_config(compact), NV, [12, NV], B)
 
 
 def _stacks(monkeypatch):

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from states import batched_solve, random_terms
+from states import batched_runner, batched_solve, random_terms
 
 from hqp_jax import cascade, controller, robot, sim, tasks
 
@@ -41,24 +41,10 @@ def _problem(seed, free_envs=()):
     return terms, levels, params.bounds
 
 
-def _runner(skip, null_space="auto", steps=2):
-    """``run(problem) -> [(tau, info, state)] * steps``: one jitted batched cascade for every
-    problem of the same shapes (the problems differ only in their values), so a test compiles
-    each configuration once."""
+def _runner(skip, null_space="auto"):
     cfg = cascade.CascadeConfig(batch_axis=sim.BATCH_AXIS, skip_pinned=skip,
                                 null_space=null_space)
-    f = jax.jit(batched_solve(cfg))
-
-    def run(problem):
-        terms, levels, bounds = problem
-        state = jax.vmap(lambda _: cascade.init_state(cfg, NV, [12, NV]))(jnp.arange(B))
-        outs = []
-        for _ in range(steps):  # a cold step, then a warm one from its state
-            tau, info, state = f(terms, levels, bounds, state)
-            outs.append((tau, info, state))
-        return jax.block_until_ready(outs)  # and every callback inside has run
-
-    return run
+    return batched_runner(cfg, NV, [12, NV], B)
 
 
 def _assert_equal(a, b, exact=True):
