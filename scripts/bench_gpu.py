@@ -280,7 +280,9 @@ def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
     summed kernel time [ns], the same per env-step and the kernel launches per time step; plus
     ``top_ops``, the ``top_ops`` HLO ops with the most device time (an op's launches summed;
     ops keyed by name, so same-named ops of other executables or devices in the trace add up;
-    library kernels as the one ``(library kernels: no hlo_op)`` entry), each with its scope;
+    library kernels as the one ``(library kernels: no hlo_op)`` entry), each with its scope,
+    and ``rest_ops``, the other ops together (how many, their time per env-step, launches per
+    time step and mean time per launch [ns]: the long tail of small kernels);
     the busy time (the union of the kernels' intervals) and the run's wall time, so that idle
     gaps (launch latency, host work) show as their difference; on a GPU ``idle`` (one
     :func:`idle_gaps` per device) says where those gaps are, and ``command_buffer_span_ns`` /
@@ -355,6 +357,11 @@ def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
     n_env_steps = batch * steps
     rows = {k: dict(ns=t, ns_per_env_step=t / n_env_steps, launches_per_step=n / steps)
             for k, (t, n) in sorted(by.items(), key=lambda kv: -kv[1][0])}
+    ranked = sorted(per_op.items(), key=lambda kv: -kv[1][0])
+    rest_t = sum(t for _, (t, _n, _k) in ranked[top_ops:])
+    rest_n = sum(n for _, (_t, n, _k) in ranked[top_ops:])
+    rest = dict(n_ops=len(ranked[top_ops:]), ns_per_env_step=rest_t / n_env_steps,
+                launches_per_step=rest_n / steps, ns_per_launch=rest_t / rest_n if rest_n else 0.0)
     return dict(trace=path, wall_s=wall, untraced_wall_s=untraced_s,
                 profiler_slowdown=None if not untraced_s else wall / untraced_s,
                 n_devices=len(gpu) or 1, busy_ns=busy, busy_ns_per_env_step=busy / n_env_steps,
@@ -363,8 +370,8 @@ def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
                 unmatched_top=sorted(unmatched.items(), key=lambda kv: -kv[1])[:10],
                 top_ops=[dict(op=op, scope=key, ns_per_env_step=t / n_env_steps,
                               launches_per_step=n / steps)
-                         for op, (t, n, key) in sorted(per_op.items(),
-                                                        key=lambda kv: -kv[1][0])[:top_ops]],
+                         for op, (t, n, key) in ranked[:top_ops]],
+                rest_ops=rest,
                 library_top=sorted(library.items(), key=lambda kv: -kv[1])[:10],
                 command_buffer_span_ns=cb_span, command_buffer_kernels_ns=cb_inner,
                 idle=gaps)
@@ -568,6 +575,12 @@ def main(argv=None) -> int:
                 for k, t in br["library_top"][:5]:
                     print(f"    {t / (batch * steps):9.1f} ns  library kernel {k[:90]}",
                           file=sys.stderr)
+                top_ns = sum(o["ns_per_env_step"] for o in br["top_ops"])
+                r = br["rest_ops"]
+                print(f"    the {len(br['top_ops'])} largest ops {top_ns:.1f} ns; the other "
+                      f"{r['n_ops']} {r['ns_per_env_step']:.1f} ns in "
+                      f"{r['launches_per_step']:.1f} launches/step "
+                      f"({r['ns_per_launch'] / 1e3:.2f} µs per launch)", file=sys.stderr)
                 print_idle(br, batch * steps, steps)
         return rec
 

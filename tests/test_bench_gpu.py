@@ -78,15 +78,29 @@ def test_kernel_breakdown_attributes_time_to_scopes(tmp_path):
     assert any("hqp.heavy" in v for v in scopes.values())
     assert any("hqp.light" in v for v in scopes.values())
     jax.block_until_ready(compiled(x))
-    br = bench_gpu.kernel_breakdown(lambda: compiled(x), hlo, str(tmp_path), batch=4, steps=1)
+    br = bench_gpu.kernel_breakdown(lambda: compiled(x), hlo, str(tmp_path), batch=4, steps=1,
+                                    top_ops=2)
     by = br["by_scope"]
     assert by["hqp.heavy"]["ns"] > by["hqp.light"]["ns"] > 0
     assert by["hqp.heavy"]["launches_per_step"] >= 1
     assert br["busy_ns"] >= by["hqp.heavy"]["ns"] and br["wall_s"] > 0
-    top = br["top_ops"]  # per HLO op, most device time first, each with its scope
-    assert top and top[0]["scope"] == "hqp.heavy"
+    # Per HLO op, most device time first, each with its scope. Which op comes first is a
+    # timing (the heavy scope's time is split over several ops, each of which may take less
+    # than the one tanh), so only the order and the attribution are asserted.
+    top = br["top_ops"]
+    assert len(top) == 2 and {o["scope"] for o in top} <= set(by)
     assert [o["ns_per_env_step"] for o in top] == sorted(
         (o["ns_per_env_step"] for o in top), reverse=True)
+    # The ops past top_ops add up with the listed ones to the scopes' total, time and launches.
+    rest = br["rest_ops"]
+    assert rest["n_ops"] >= 1
+    assert all(o["ns_per_env_step"] * 4 >= rest["ns_per_launch"] for o in top)  # ≥ their mean
+    assert sum(o["ns_per_env_step"] for o in top) + rest["ns_per_env_step"] == pytest.approx(
+        sum(r["ns_per_env_step"] for r in by.values()), rel=1e-9)
+    assert sum(o["launches_per_step"] for o in top) + rest["launches_per_step"] == pytest.approx(
+        sum(r["launches_per_step"] for r in by.values()), rel=1e-12)
+    assert rest["ns_per_launch"] == pytest.approx(
+        rest["ns_per_env_step"] * 4 / rest["launches_per_step"], rel=1e-12)  # batch 4, 1 step
 
 
 def test_predict_largest_doubles_along_the_measured_memory_line():
