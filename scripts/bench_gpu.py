@@ -358,9 +358,9 @@ def kernel_breakdown(run, hlo: str, trace_dir: str, batch: int, steps: int,
     rows = {k: dict(ns=t, ns_per_env_step=t / n_env_steps, launches_per_step=n / steps)
             for k, (t, n) in sorted(by.items(), key=lambda kv: -kv[1][0])}
     ranked = sorted(per_op.items(), key=lambda kv: -kv[1][0])
-    rest_t = sum(t for _, (t, _n, _k) in ranked[top_ops:])
-    rest_n = sum(n for _, (_t, n, _k) in ranked[top_ops:])
-    rest = dict(n_ops=len(ranked[top_ops:]), ns_per_env_step=rest_t / n_env_steps,
+    tail = [(t, n) for _, (t, n, _) in ranked[top_ops:]]
+    rest_t, rest_n = sum(t for t, _ in tail), sum(n for _, n in tail)
+    rest = dict(n_ops=len(tail), ns_per_env_step=rest_t / n_env_steps,
                 launches_per_step=rest_n / steps, ns_per_launch=rest_t / rest_n if rest_n else 0.0)
     return dict(trace=path, wall_s=wall, untraced_wall_s=untraced_s,
                 profiler_slowdown=None if not untraced_s else wall / untraced_s,

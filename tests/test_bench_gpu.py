@@ -78,8 +78,9 @@ def test_kernel_breakdown_attributes_time_to_scopes(tmp_path):
     assert any("hqp.heavy" in v for v in scopes.values())
     assert any("hqp.light" in v for v in scopes.values())
     jax.block_until_ready(compiled(x))
-    br = bench_gpu.kernel_breakdown(lambda: compiled(x), hlo, str(tmp_path), batch=4, steps=1,
-                                    top_ops=2)
+    batch = 4  # x's leading axis; one step
+    br = bench_gpu.kernel_breakdown(lambda: compiled(x), hlo, str(tmp_path), batch=batch,
+                                    steps=1, top_ops=2)
     by = br["by_scope"]
     assert by["hqp.heavy"]["ns"] > by["hqp.light"]["ns"] > 0
     assert by["hqp.heavy"]["launches_per_step"] >= 1
@@ -94,13 +95,13 @@ def test_kernel_breakdown_attributes_time_to_scopes(tmp_path):
     # The ops past top_ops add up with the listed ones to the scopes' total, time and launches.
     rest = br["rest_ops"]
     assert rest["n_ops"] >= 1
-    assert all(o["ns_per_env_step"] * 4 >= rest["ns_per_launch"] for o in top)  # ≥ their mean
+    assert all(o["ns_per_env_step"] * batch >= rest["ns_per_launch"] for o in top)  # ≥ its mean
     assert sum(o["ns_per_env_step"] for o in top) + rest["ns_per_env_step"] == pytest.approx(
         sum(r["ns_per_env_step"] for r in by.values()), rel=1e-9)
     assert sum(o["launches_per_step"] for o in top) + rest["launches_per_step"] == pytest.approx(
         sum(r["launches_per_step"] for r in by.values()), rel=1e-12)
     assert rest["ns_per_launch"] == pytest.approx(
-        rest["ns_per_env_step"] * 4 / rest["launches_per_step"], rel=1e-12)  # batch 4, 1 step
+        rest["ns_per_env_step"] * batch / rest["launches_per_step"], rel=1e-12)
 
 
 def test_predict_largest_doubles_along_the_measured_memory_line():
