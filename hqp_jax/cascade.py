@@ -40,6 +40,13 @@ How the levels are solved (this is where we go beyond the paper; ``../shared/DES
   :mod:`hqp_jax.ipm` started at the higher level's solution (z = 0), behind a fast path that
   first tries the previous control step's active set (exact KKT solve + certificate); or the
   ADMM of :mod:`hqp_jax.qp` (with polish), warm-started from the previous step's solution.
+* A level with nothing left to choose is not solved. Below a level whose rows have full rank
+  by structure (a joint task on every dof: the paper's joint-damping level 2, whose
+  ``A M⁻¹ T`` is invertible), every lower level and the final QP have an empty null space in
+  exact arithmetic, so they return the higher levels' x with no computation (:func:`solve`'s
+  ``full_rank``, which :class:`hqp_jax.controller.Controller` derives from its task specs).
+  Elsewhere, under a named batch axis, a level that the numerical rank test finds pinned for
+  every env is skipped for that step (``CascadeConfig.skip_pinned``).
 
 Both ``hqp`` and ``rhqp`` use exactly this machinery; what differs is exactly what the paper
 changes — q̈ as variables and the dynamics as equality rows (hqp) versus neither (rhqp).
@@ -171,7 +178,12 @@ class CascadeConfig:
             levels' x, no multiplier (fast-path levels only; :func:`_level`). With
             the paper's joint-damping level 2 the regularization is pinned on every step. On
             the Gram–Schmidt path such a level's null space is then built in two stages (the
-            task rows, then the frozen bound rows in the same per-step decision).
+            task rows, then the frozen bound rows in the same per-step decision). Where the
+            pin is known from the rows' structure (:func:`solve`'s ``full_rank``: the
+            paper's level 2 is a joint task on every dof), the levels below are not computed
+            at all, on every backend, with or without the axis: on an H200 at 16 384 envs
+            4.25 → 4.69 M env-steps/s, on one CPU core the rHQP controller p50 566 → 476 µs
+            (session 35). ``False``: every level is reduced and solved (the tests' oracle).
         compact_frozen: under ``batch_axis`` on the Gram–Schmidt path, gather the higher
             level's frozen bound rows (usually 0–3 of 30) into the few rows its task rows
             leave free in the null-space kernel's block (below the paper's level 1: a 16-row
@@ -702,6 +714,7 @@ def solve(
     levels: Sequence[TaskRows],
     bounds: Bounds,
     state: CascadeState | None = None,
+    full_rank: Sequence[bool] | None = None,
 ) -> tuple[jax.Array, CascadeInfo, CascadeState]:
     """Run the cascade: K task levels then the regularization; return (τ, info, new state).
 
@@ -712,6 +725,18 @@ def solve(
             level are stacked with ``tasks.stack``.
         bounds: traced limits (see :class:`Bounds`).
         state: warm start from the previous control step (``None``: zeros).
+        full_rank: static, one bool per level: its rows ``A_k`` have full column rank ``nv``
+            by their structure, whatever the state (a joint task on every dof: ``A_k = I``, as
+            the paper's joint-damping level 2; :meth:`hqp_jax.controller.Controller.control`
+            passes it from its task specs). Then ``A_k M⁻¹ T`` (rhqp), or ``[A_k, 0]`` with
+            the dynamics rows (hqp), pins every direction, and with ``config.skip_pinned``
+            the levels below the first such level, the regularization among them, are not
+            computed (fast-path levels only): each returns its exact solution, the one its
+            solve would return on the empty null space (:func:`_level`: the higher levels'
+            x, no multiplier, residuals 0, certified, ``n_free = 0``), on every backend and
+            with or without the batch axis. ``None``: no level (the rank is decided
+            numerically, per step). A ``True`` for rows that do not have full rank skips
+            levels that had freedom: pass it only from the rows' structure.
 
     Returns:
         tau: (nv,) applied torque [N m | N], finite and within ``[τ̲, τ̄]`` whatever the input.
@@ -721,6 +746,10 @@ def solve(
     levels = tuple(levels)
     if not levels:
         raise ValueError("the cascade needs at least one task level")
+    full_rank = (False,) * len(levels) if full_rank is None else tuple(full_rank)
+    if len(full_rank) != len(levels) or not all(isinstance(f, bool) for f in full_rank):
+        raise ValueError(f"full_rank must be one bool per level ({len(levels)}), "
+                         f"got {full_rank!r}")
     nv = terms.M.shape[0]
     if state is None:
         state = init_state(config, nv, [r.A.shape[0] for r in levels])
@@ -768,7 +797,7 @@ def solve(
         tau_c, info_levels, new_state = _osf(safe_terms, safe_levels, Minv), (), state
     else:
         tau_c, info_levels, new_state = _hierarchy(
-            config, safe_terms, safe_levels, safe_bounds, state, L, Lit, Minv
+            config, safe_terms, safe_levels, safe_bounds, state, L, Lit, Minv, full_rank
         )
     fallback = fallback_torque(config, terms, user_bounds)
     lo = jnp.minimum(safe_bounds.tau_min, safe_bounds.tau_max)
@@ -830,9 +859,9 @@ def _factor(terms: Terms) -> tuple[jax.Array, jax.Array]:
     return L, ok
 
 
-def _hierarchy(config, terms, levels, bounds, state, L, Lit, Minv):
+def _hierarchy(config, terms, levels, bounds, state, L, Lit, Minv, full_rank):
     """The task levels and the regularization; ``L`` the lower Cholesky factor of M, ``Lit``
-    its inverse transpose L⁻ᵀ, ``Minv`` = M⁻¹."""
+    its inverse transpose L⁻ᵀ, ``Minv`` = M⁻¹; ``full_rank`` (static) as :func:`solve`'s."""
     lay = _layout(config, terms, bounds, L, Lit, Minv)
     x = jnp.zeros(lay.n_x, terms.M.dtype)
     pins = []  # rows kept by lower levels (normalized later)
@@ -853,7 +882,15 @@ def _hierarchy(config, terms, levels, bounds, state, L, Lit, Minv):
     if eq_rows:
         lo_low = jnp.where(eq_mask, -jnp.inf, lo_low)
         hi_low = jnp.where(eq_mask, jnp.inf, hi_low)
+    # Below the first structurally full-rank level nothing is free (see solve's full_rank).
+    pinned_below = config.skip_pinned and any(full_rank)
     for k, rows in enumerate(levels):
+        if pinned_below and k > full_rank.index(True) and _fast_path(config, config.qp):
+            infos.append(_static_pinned(x, lay.rows_C.shape[0]
+                                        + (rows.A.shape[0] if config.slack_bounded(k) else 0)))
+            xs.append(x)
+            ys.append(jnp.zeros_like(state.y[k]))
+            continue
         G, c = lay.task(rows)
         C = lay.rows_C
         lo, hi = (lay.rows_lo, lay.rows_hi) if k == 0 else (lo_low, hi_low)
@@ -881,6 +918,10 @@ def _hierarchy(config, terms, levels, bounds, state, L, Lit, Minv):
         ys.append(sol.y)
     C, lo, hi = lay.rows_C, lo_low, hi_low
     reg_settings = config.reg_qp or config.qp
+    if pinned_below and _fast_path(config, reg_settings):
+        infos.append(_static_pinned(x, C.shape[0]))
+        return lay.tau(x), tuple(infos), CascadeState(x=(*xs, x),
+                                                      y=(*ys, jnp.zeros_like(state.y[-1])))
     with jax.named_scope("hqp.regularization"):
         x, sol, n_free, _ = _level(
             config, reg_settings, batch, pins, task_rows, lay.n_x, basis, x, C.shape[0], False,
@@ -999,6 +1040,13 @@ def _pinned(x0, m: int):
         x=jnp.zeros_like(x0), z=jnp.zeros(m, x0.dtype), y=jnp.zeros(m, x0.dtype),
         prim_res=zero, dual_res=zero, status=jnp.asarray(qpsolve.SOLVED, jnp.int32),
         polished=jnp.asarray(True))
+
+
+def _static_pinned(x0, m: int) -> LevelInfo:
+    """The :class:`LevelInfo` of a level below a full-rank one (:func:`solve`'s
+    ``full_rank``): :func:`_pinned`'s solution, nothing frozen, ``n_free = 0``."""
+    _, sol = _pinned(x0, m)
+    return _info(sol, jnp.zeros(m, x0.dtype), jnp.zeros((), jnp.int32), True)
 
 
 def _unless_pinned(skip: bool, axis, n_free, x0, m: int, solve):

@@ -112,6 +112,18 @@ class Controller:
         """Rows per level, m_k."""
         return tuple(sum(t.m for t in lv) for lv in self.levels)
 
+    @property
+    def full_rank(self) -> tuple[bool, ...]:
+        """Per level: whether its joint tasks cover every dof, so that its rows have full
+        column rank ``nv`` whatever the state (the selection rows of all ``nv`` dofs; the
+        paper's joint-damping level 2). The levels below the first such level, and the
+        regularization, have nothing left to choose: :func:`hqp_jax.cascade.solve` skips them
+        (its ``full_rank``)."""
+        nv = self.robot.nv
+        return tuple(
+            len({d for t in lv if isinstance(t, tasks.JointTask) for d in t.dofs}) == nv
+            for lv in self.levels)
+
     def init_state(self) -> cascade.CascadeState:
         """Zero warm start."""
         return cascade.init_state(self.config, self.robot.nv, self.task_dims)
@@ -262,7 +274,8 @@ class Controller:
         with jax.named_scope("hqp.rows"):
             rows = self.rows(terms, params)
         with jax.named_scope("hqp.cascade"):
-            return cascade.solve(self.config, terms, rows, params.bounds, state)
+            return cascade.solve(self.config, terms, rows, params.bounds, state,
+                                 self.full_rank)
 
 
 def paper_levels(robot: Robot, nullspace_joints: Sequence[str] | None = None) -> tuple:

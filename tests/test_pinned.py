@@ -143,3 +143,74 @@ def test_gradient_through_skipped_level(null_space="gram_schmidt"):
             g, r = np.asarray(g), np.asarray(r)
             assert np.all(np.isfinite(g)) and np.abs(r).max() > 0, free_envs
             np.testing.assert_array_less(np.abs(g - r), 1e-8 * (1.0 + np.abs(r)))
+
+
+def test_full_rank_levels_from_the_task_specs():
+    """A level whose joint tasks cover every dof has full rank by structure; frames do not."""
+    assert controller.paper_controller(ROBOT).full_rank == (False, True)
+    yaw = ("left_shoulder_yaw", "right_shoulder_yaw")
+    assert controller.paper_controller(ROBOT, nullspace_joints=yaw).full_rank == (False, False)
+    half = NV // 2
+    split = (tasks.JointTask(dofs=tuple(range(half))), tasks.JointTask(dofs=tuple(range(half, NV))))
+    ctrl = controller.Controller(ROBOT, (split, controller.paper_levels(ROBOT)[0]))
+    assert ctrl.full_rank == (True, False)
+    terms = jax.tree.map(lambda a: a[0], random_terms(ROBOT, np.random.default_rng(0), 1))
+    cfg = cascade.CascadeConfig()
+    rows = controller.paper_controller(ROBOT).rows(terms, controller.paper_controller(
+        ROBOT).default_params(terms))
+    with pytest.raises(ValueError, match="full_rank"):
+        cascade.solve(cfg, terms, rows, controller.paper_controller(ROBOT).default_bounds(),
+                      full_rank=(True,))
+
+
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("formulation", ["rhqp", "hqp"])
+def test_levels_below_a_full_rank_level_are_not_computed(monkeypatch, formulation):
+    """The paper's hierarchy plus a third level (a posture task on the shoulder yaws) below the
+    joint-damping level 2: with ``skip_pinned`` neither level 3 nor the regularization is
+    reduced or solved (counted at trace time), and every output — torque, diagnostics, warm
+    start — equals, bit for bit, the cascade that solves them (``skip_pinned=False``: their
+    null spaces come out empty) on random states with 0.3× torque limits, over two warm
+    steps, on one instance (what the CPU real-time path runs)."""
+    calls = _count_traced(monkeypatch, "_reduced_solve")
+    yaw = ("left_shoulder_yaw", "right_shoulder_yaw")
+    paper = controller.paper_levels(ROBOT)
+    levels = (*paper, controller.paper_levels(ROBOT, nullspace_joints=yaw)[1])
+    terms = random_terms(ROBOT, np.random.default_rng(5), 4, scale=0.5)
+    outs, traced = {}, {}
+    for skip in (True, False):
+        ctrl = controller.Controller(ROBOT, levels, cascade.CascadeConfig(
+            formulation, skip_pinned=skip))
+        assert ctrl.full_rank == (False, True, False)
+        step = jax.jit(ctrl.control)
+        c0, res = len(calls), []
+        for e in range(4):
+            t = jax.tree.map(lambda a, e=e: a[e], terms)
+            params = ctrl.default_params(t)
+            b = params.bounds
+            params = params._replace(bounds=b._replace(tau_min=0.3 * b.tau_min,
+                                                       tau_max=0.3 * b.tau_max))
+            state = ctrl.init_state()
+            for _ in range(2):
+                tau, info, state = step(t, params, state)
+                res.append((tau, info, state))
+        outs[skip], traced[skip] = res, len(calls) - c0
+    assert traced == {True: 2, False: 4}  # levels 1 and 2 only, against all four
+    _assert_equal(outs[True], outs[False])
+    infos = [r[1] for r in outs[True]]
+    assert all(int(i.status) == cascade.OK for i in infos)
+    assert all(int(i.levels[k].n_free) == 0 for i in infos for k in (2, 3))
+    assert sum(int(i.levels[0].n_active) for i in infos) > 0  # torque bounds were active
+
+
+def _count_traced(monkeypatch, name):
+    """Count the traces of ``cascade.<name>`` (calls while jit traces, not executions)."""
+    calls = []
+    orig = getattr(cascade, name)
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return orig(*args, **kwargs)
+
+    monkeypatch.setattr(cascade, name, counted)
+    return calls
