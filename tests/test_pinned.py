@@ -56,15 +56,18 @@ def _assert_equal(a, b, exact=True):
             np.testing.assert_array_less(np.abs(x - y), 1e-9 * (1.0 + np.abs(y)))
 
 
-def _count(monkeypatch, name):
+def _count(monkeypatch, name, traced=False):
     """Count the calls of ``cascade.<name>`` that run (a callback inside each; none in a
-    skipped branch)."""
+    skipped branch), or with ``traced`` the calls while jit traces."""
     calls = []
     orig = getattr(cascade, name)
 
     def counted(*args, **kwargs):
         out = orig(*args, **kwargs)
-        jax.debug.callback(lambda: calls.append(1))
+        if traced:
+            calls.append(1)
+        else:
+            jax.debug.callback(lambda: calls.append(1))
         return out
 
     monkeypatch.setattr(cascade, name, counted)
@@ -155,12 +158,10 @@ def test_full_rank_levels_from_the_task_specs():
     ctrl = controller.Controller(ROBOT, (split, controller.paper_levels(ROBOT)[0]))
     assert ctrl.full_rank == (True, False)
     terms = jax.tree.map(lambda a: a[0], random_terms(ROBOT, np.random.default_rng(0), 1))
-    cfg = cascade.CascadeConfig()
-    rows = controller.paper_controller(ROBOT).rows(terms, controller.paper_controller(
-        ROBOT).default_params(terms))
+    paper = controller.paper_controller(ROBOT)
+    rows = paper.rows(terms, paper.default_params(terms))
     with pytest.raises(ValueError, match="full_rank"):
-        cascade.solve(cfg, terms, rows, controller.paper_controller(ROBOT).default_bounds(),
-                      full_rank=(True,))
+        cascade.solve(paper.config, terms, rows, paper.default_bounds(), full_rank=(True,))
 
 
 @pytest.mark.timeout(600)
@@ -172,7 +173,7 @@ def test_levels_below_a_full_rank_level_are_not_computed(monkeypatch, formulatio
     start — equals, bit for bit, the cascade that solves them (``skip_pinned=False``: their
     null spaces come out empty) on random states with 0.3× torque limits, over two warm
     steps, on one instance (what the CPU real-time path runs)."""
-    calls = _count_traced(monkeypatch, "_reduced_solve")
+    calls = _count(monkeypatch, "_reduced_solve", traced=True)
     yaw = ("left_shoulder_yaw", "right_shoulder_yaw")
     paper = controller.paper_levels(ROBOT)
     levels = (*paper, controller.paper_levels(ROBOT, nullspace_joints=yaw)[1])
@@ -201,16 +202,3 @@ def test_levels_below_a_full_rank_level_are_not_computed(monkeypatch, formulatio
     assert all(int(i.status) == cascade.OK for i in infos)
     assert all(int(i.levels[k].n_free) == 0 for i in infos for k in (2, 3))
     assert sum(int(i.levels[0].n_active) for i in infos) > 0  # torque bounds were active
-
-
-def _count_traced(monkeypatch, name):
-    """Count the traces of ``cascade.<name>`` (calls while jit traces, not executions)."""
-    calls = []
-    orig = getattr(cascade, name)
-
-    def counted(*args, **kwargs):
-        calls.append(1)
-        return orig(*args, **kwargs)
-
-    monkeypatch.setattr(cascade, name, counted)
-    return calls
