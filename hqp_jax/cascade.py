@@ -183,7 +183,8 @@ class CascadeConfig:
             paper's level 2 is a joint task on every dof), the levels below are not computed
             at all, on every backend, with or without the axis: on an H200 at 16 384 envs
             4.25 → 4.69 M env-steps/s, on one CPU core the controller's p50 514 → 439 µs
-            (rHQP) and 717 → 548 µs (HQP) (session 35). ``False``: every level is reduced and solved (the tests' oracle).
+            (rHQP) and 717 → 548 µs (HQP) (session 35). ``False``: every level is reduced
+            and solved (the tests' oracle).
         compact_frozen: under ``batch_axis`` on the Gram–Schmidt path, gather the higher
             level's frozen bound rows (usually 0–3 of 30) into the few rows its task rows
             leave free in the null-space kernel's block (below the paper's level 1: a 16-row
