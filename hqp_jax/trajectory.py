@@ -113,6 +113,30 @@ def cubic_spline(
     return CubicSpline(t=t, coeffs=jnp.stack([c0, c1, c2, c3], axis=1))
 
 
+# Up to this many knots the segment is found by comparing t with every knot (one fused
+# kernel); above, by a binary search unrolled at trace time (⌈log₂(K + 1)⌉ selects). Neither
+# is a loop. JAX's default search is a while loop, and a GPU waits for the host on every
+# iteration of one: in session 36's H200 profile of scripts/bench_gpu.py (two hands, four
+# splines) its four loops of three iterations were about 60 of the 536 kernel launches of a
+# control step, plus 16 host round trips.
+_COMPARE_ALL_KNOTS = 64
+
+
+def _segment(tk: Array, t: Array) -> Array:
+    """How many knots are ``<= t``: ``searchsorted(tk, t, side="right")`` for sorted ``tk``
+    of static length K (0 for a NaN ``t``), compiled without a loop."""
+    K = tk.shape[0]
+    if K <= _COMPARE_ALL_KNOTS:
+        return jnp.sum(tk <= t, dtype=jnp.int32)
+    lo, hi = jnp.int32(0), jnp.int32(K)  # tk[:lo] <= t < tk[hi:]
+    for _ in range(int(np.ceil(np.log2(K + 1)))):
+        mid = (lo + hi) // 2
+        go = (lo < hi) & (tk[jnp.minimum(mid, K - 1)] <= t)
+        stop = (lo < hi) & ~go
+        lo, hi = jnp.where(go, mid + 1, lo), jnp.where(stop, mid, hi)
+    return lo
+
+
 def evaluate(spline: CubicSpline, t: Array) -> tuple[Array, Array, Array]:
     """Samples a spline and its first two time derivatives.
 
@@ -132,7 +156,7 @@ def evaluate(spline: CubicSpline, t: Array) -> tuple[Array, Array, Array]:
     t = jnp.asarray(t, tk.dtype)
     tc = jnp.clip(t, tk[0], tk[-1])
     n_seg = spline.coeffs.shape[0]
-    i = jnp.clip(jnp.searchsorted(tk, tc, side="right") - 1, 0, n_seg - 1)
+    i = jnp.clip(_segment(tk, tc) - 1, 0, n_seg - 1)
     c0, c1, c2, c3 = (spline.coeffs[i, k] for k in range(4))
     s = tc - tk[i]
     x = c0 + s * (c1 + s * (c2 + s * c3))

@@ -119,6 +119,41 @@ def test_spline_holds_outside_range():
 
 
 @pytest.mark.timeout(120)
+@pytest.mark.parametrize("n_knots", [5, 200])  # the compared and the unrolled search
+def test_segment_search_is_numpys_and_compiles_no_loop(n_knots):
+    """The spline's segment index equals numpy's ``searchsorted(side="right")`` exactly (at
+    the knots, between them, outside, repeated knots, ±inf; 0 for NaN) and its program has
+    no loop (JAX's default search is one: a host round trip per iteration on a GPU)."""
+    rng = np.random.default_rng(n_knots)
+    tk = np.sort(rng.uniform(0.0, 3.0, n_knots))
+    tk[n_knots // 2] = tk[n_knots // 2 - 1]  # a repeated knot
+    t = np.concatenate([tk, 0.5 * (tk[1:] + tk[:-1]), rng.uniform(-1.0, 4.0, 50),
+                        [-np.inf, np.inf, tk[0] - 1e-12, tk[-1] + 1e-12]])
+    seg = jax.jit(jax.vmap(trajectory._segment, in_axes=(None, 0)))
+    np.testing.assert_array_equal(np.asarray(seg(jnp.asarray(tk), jnp.asarray(t))),
+                                  np.searchsorted(tk, t, side="right"))
+    assert int(trajectory._segment(jnp.asarray(tk), jnp.nan)) == 0  # numpy sorts NaN last: K
+    sp = trajectory.cubic_spline(np.linspace(0.0, 1.0, n_knots), _points(0)[:1].repeat(
+        n_knots, axis=0))
+    assert not _loops(jax.make_jaxpr(trajectory.evaluate)(sp, 0.3).jaxpr)
+
+
+def _loops(jaxpr) -> list[str]:
+    """The loop primitives (``while``, ``scan``: both a while loop in XLA) anywhere in
+    ``jaxpr``, nested jaxprs included."""
+    found = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name in ("while", "scan"):
+            found.append(eqn.primitive.name)
+        for v in eqn.params.values():
+            for j in (v if isinstance(v, (tuple, list)) else (v,)):
+                inner = getattr(j, "jaxpr", j)  # a ClosedJaxpr's, or a Jaxpr itself
+                if hasattr(inner, "eqns"):
+                    found += _loops(inner)
+    return found
+
+
+@pytest.mark.timeout(120)
 def test_spline_validation_and_gradient():
     with pytest.raises(ValueError, match="points"):
         trajectory.cubic_spline(jnp.asarray(T_KNOTS), jnp.zeros(5))
