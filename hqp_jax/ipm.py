@@ -23,7 +23,8 @@ predictor and the corrector) and, when there are equality rows, a Schur compleme
 ``E H⁻¹ Eᵀ`` (one more Cholesky). Rows are normalized and the objective scaled before the
 iterations (the solution does not depend on it). Once the residuals and the complementarity gap
 are below ``tol`` the state is frozen (``jnp.where``), so the remaining iterations are no-ops and
-the output stays finite.
+the output stays finite; ``solve(..., stop_when_done=True)`` ends the loop there instead (a while
+loop: the same values, for callers that do not reverse-differentiate through the iterations).
 
 Gradients: ``grad="unrolled"`` differentiates the iterations (exact derivative of what was
 computed; memory ∝ iters), ``grad="implicit"`` reuses :mod:`hqp_jax.qp`'s custom VJP through
@@ -63,7 +64,8 @@ class IPMSettings:
     """Static settings of the interior-point solver (hashable).
 
     Attributes:
-        iters: Newton iterations (fixed, Python int >= 1).
+        iters: Newton iterations (fixed, Python int >= 1; at most, with ``solve``'s
+            ``stop_when_done``).
         tol: relative residual / gap below which the state is frozen (float64).
         tol_float32: the same in float32 (default 1e-8; it was a fixed 1e-6 before session
             22). Frozen at 1e-6 the float32 iterate had not yet told active rows from
@@ -133,7 +135,8 @@ class IPMSettings:
                 f"IPMSettings.grad must be 'unrolled' or 'implicit', got {self.grad!r}")
 
 
-def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSolution:
+def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows,
+          stop_when_done: bool = False) -> QPSolution:
     qp = qpmod._cast(qp)
     ok, qp, warm0 = qpmod._sanitize(qp, warm)
     P, q, A, l, u = qp
@@ -289,7 +292,14 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
         return (*new, done | conv | ~finite, held)
 
     st = (x0, s_u, s_l, z_u, z_l, nu, jnp.zeros((), bool), jnp.zeros((), bool))
-    x, s_u, s_l, z_u, z_l, nu, _, _ = lax.fori_loop(0, settings.iters, body, st)
+    if stop_when_done:
+        # A frozen state is a fixed point of ``body`` (``keep``), so ending the loop there
+        # changes no value; under vmap it runs until every problem is frozen (or ``iters``).
+        _, st = lax.while_loop(lambda c: (c[0] < settings.iters) & ~c[1][6],
+                               lambda c: (c[0] + 1, body(c[0], c[1])), (jnp.int32(0), st))
+    else:
+        st = lax.fori_loop(0, settings.iters, body, st)
+    x, s_u, s_l, z_u, z_l, nu, _, _ = st
     # Back to the caller's scaling: y = ŷ r / c.
     y = (z_u - z_l + fe * (Sel.T @ nu)) * r / c
 
@@ -352,23 +362,24 @@ def _core(settings: IPMSettings, qp: QP, warm: QPState | None, eq_rows) -> QPSol
                       status.astype(jnp.int32), polished)
 
 
-def _implicit_fwd(settings, eq_rows, qp, warm):
-    sol = _core(settings, qp, warm, eq_rows)
+def _implicit_fwd(settings, eq_rows, stop_when_done, qp, warm):
+    sol = _core(settings, qp, warm, eq_rows, stop_when_done)
     return sol, (qp, sol, warm)
 
 
 @precision.highest
-def _implicit_bwd(settings, eq_rows, res, g):
+def _implicit_bwd(settings, eq_rows, stop_when_done, res, g):
     return qpmod._solve_implicit_bwd(settings, res, g)
 
 
-_implicit = jax.custom_vjp(lambda s, e, qp, warm: _core(s, qp, warm, e), nondiff_argnums=(0, 1))
+_implicit = jax.custom_vjp(lambda s, e, stop, qp, warm: _core(s, qp, warm, e, stop),
+                           nondiff_argnums=(0, 1, 2))
 _implicit.defvjp(_implicit_fwd, _implicit_bwd)
 
 
 @precision.highest
 def solve(qp: QP, settings: IPMSettings = IPMSettings(), warm: QPState | None = None,
-          eq_rows: tuple[int, ...] | None = None) -> QPSolution:
+          eq_rows: tuple[int, ...] | None = None, stop_when_done: bool = False) -> QPSolution:
     """Solve ``min ½xᵀPx + qᵀx s.t. l ≤ Ax ≤ u`` with a fixed number of Newton steps.
 
     Args:
@@ -378,11 +389,17 @@ def solve(qp: QP, settings: IPMSettings = IPMSettings(), warm: QPState | None = 
         eq_rows: static indices of the equality rows, which must hold finite ``l = u`` (else
             the status is not SOLVED); ``None`` detects ``l == u`` at run time (then every row
             takes part in the Schur complement).
+        stop_when_done: static; end the Newton loop once the state is frozen (converged to
+            ``tol``, or non-finite), at most ``settings.iters`` steps, instead of always
+            running all of them. The result is the same to the bit: a frozen state is a fixed
+            point of the step. Under ``vmap`` the loop runs until every problem is frozen. A
+            while loop, so reverse mode needs ``grad="implicit"`` or a caller that carries its
+            own derivative (the cascade's fast-path fallback does).
 
     Returns:
         :class:`hqp_jax.qp.QPSolution` (``polished``: the active-set polish was accepted).
     """
     eq = None if eq_rows is None else tuple(int(i) for i in eq_rows)
     if settings.grad == "implicit":
-        return _implicit(settings, eq, qp, warm)
-    return _core(settings, qp, warm, eq)
+        return _implicit(settings, eq, bool(stop_when_done), qp, warm)
+    return _core(settings, qp, warm, eq, bool(stop_when_done))
