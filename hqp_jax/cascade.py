@@ -558,9 +558,10 @@ def _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y, z_ref):
     def full(pr, w):
         # ``polished`` marks the fast path's certified answer (LevelInfo.fast), not the
         # interior point's own polish. The Newton loop ends once the iterate is frozen (the
-        # same bits as all ``iters`` steps; this function carries its own derivative, see
-        # _warm_level_solve): on 120 cascade-shaped corpus QPs frozen after a median of 10–15
-        # steps in float64, 10–23 in float32, at most 26, of the 50 (session 36).
+        # same values as all ``iters`` steps, see ipm.solve; this function carries its own
+        # derivative, see _warm_level_solve): on 120 cascade-shaped corpus QPs frozen after a
+        # median of 10–15 steps in float64, 10–23 in float32, at most 26, of the 50
+        # (session 36).
         with jax.named_scope("hqp.fallback"):
             return ipm.solve(pr, settings, w, eq_rows=eq_rows, stop_when_done=True)._replace(
                 polished=jnp.asarray(False))

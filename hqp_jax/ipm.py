@@ -380,7 +380,8 @@ _implicit.defvjp(_implicit_fwd, _implicit_bwd)
 @precision.highest
 def solve(qp: QP, settings: IPMSettings = IPMSettings(), warm: QPState | None = None,
           eq_rows: tuple[int, ...] | None = None, stop_when_done: bool = False) -> QPSolution:
-    """Solve ``min ½xᵀPx + qᵀx s.t. l ≤ Ax ≤ u`` with a fixed number of Newton steps.
+    """Solve ``min ½xᵀPx + qᵀx s.t. l ≤ Ax ≤ u`` with a fixed number of Newton steps (at most
+    that many with ``stop_when_done``).
 
     Args:
         qp: the problem (see :class:`hqp_jax.qp.QP`).
@@ -391,10 +392,13 @@ def solve(qp: QP, settings: IPMSettings = IPMSettings(), warm: QPState | None = 
             takes part in the Schur complement).
         stop_when_done: static; end the Newton loop once the state is frozen (converged to
             ``tol``, or non-finite), at most ``settings.iters`` steps, instead of always
-            running all of them. The result is the same to the bit: a frozen state is a fixed
-            point of the step. Under ``vmap`` the loop runs until every problem is frozen. A
-            while loop, so reverse mode needs ``grad="implicit"`` or a caller that carries its
-            own derivative (the cascade's fast-path fallback does).
+            running all of them. The same values: a frozen state is a fixed point of the
+            step. Bit for bit where XLA compiles the two loops' arithmetic alike (with its
+            default flags on a CPU: tests/test_ipm_early_stop.py; the test suite's LLVM -O0
+            with the classic emitters rounds them differently). Under ``vmap`` the loop runs
+            until every problem is frozen. A while loop, so reverse mode needs
+            ``grad="implicit"`` or a caller that carries its own derivative (the cascade's
+            fast-path fallback does).
 
     Returns:
         :class:`hqp_jax.qp.QPSolution` (``polished``: the active-set polish was accepted).
