@@ -47,3 +47,25 @@ def batched_runner(cfg: cascade.CascadeConfig, nv: int, rows, n_envs: int, steps
         return jax.block_until_ready(outs)
 
     return run
+
+
+# XLA's default CPU fusion emitters. The suite's flags (tests/conftest.py: LLVM -O0 with the
+# classic emitters) can round two programs that do the same arithmetic differently, e.g. the
+# interior point's early-stopping while loop and its fixed-count loop (either flag alone does
+# not): tests that compare two programs bit for bit compile them with this.
+XLA_DEFAULT_EMITTERS = {"xla_cpu_use_fusion_emitters": True}
+
+
+def default_emitters_jit(fn):
+    """``fn`` jitted and compiled with :data:`XLA_DEFAULT_EMITTERS`, once per argument shapes
+    and dtypes (traced like ``jax.jit``: once per new signature)."""
+    cache = {}
+
+    def run(*args):
+        key = tuple((jnp.shape(x), jnp.result_type(x)) for x in jax.tree.leaves(args))
+        key = (jax.tree.structure(args), key)
+        if key not in cache:
+            cache[key] = jax.jit(fn).lower(*args).compile(XLA_DEFAULT_EMITTERS)
+        return cache[key](*args)
+
+    return run

@@ -5,11 +5,11 @@ to ``tol``, or non-finite) is a fixed point of the step, so ending the loop ther
 same bits, alone, for a whole batch (the loop then runs until every problem is frozen) and in
 the cascade's fast-path fallback, which uses it; and the loop must really end earlier.
 
-Both programs are compiled with XLA's default fusion emitters (``COMPILE``). Under the suite's
-own XLA:CPU flags (LLVM -O0 *and* the classic emitters, tests/conftest.py; either flag alone
-keeps the bits) XLA rounds the two loops' arithmetic differently: the float64 solutions then
-differ by up to 8e-9 relative, and on ill-conditioned float32 problems the polish can accept
-in one and not the other (session 36, 16 corpus QPs).
+Both programs are compiled with XLA's default fusion emitters (``states.default_emitters_jit``).
+Under the suite's own XLA:CPU flags (LLVM -O0 *and* the classic emitters, tests/conftest.py;
+either flag alone keeps the bits) XLA rounds the two loops' arithmetic differently: the float64
+solutions then differ by up to 8e-9 relative, and on ill-conditioned float32 problems the polish
+can accept in one and not the other (session 36, 16 corpus QPs).
 """
 
 import jax
@@ -17,28 +17,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax import lax
-from states import batched_solve, random_terms
+from states import batched_solve, default_emitters_jit, random_terms
 
 from hqp_jax import cascade, controller, ipm, qp_corpus, robot, sim
 from hqp_jax.qp import QP
 
 KINDS = ("rhqp_level1", "rhqp_level2", "hqp_level1", "hqp_level2", "regularization")
-COMPILE = {"xla_cpu_use_fusion_emitters": True}  # XLA's default (see the module docstring)
-
-
-def _compiled(fn):
-    """``fn`` jitted and compiled with ``COMPILE``, once per argument shapes."""
-    cache = {}
-
-    def run(*args):
-        key = tuple((x.shape, x.dtype) for x in jax.tree.leaves(args))
-        if key not in cache:
-            cache[key] = jax.jit(fn).lower(*args).compile(COMPILE)
-        return cache[key](*args)
-
-    return run
-
-
 def _counting_lax(monkeypatch, counts):
     """``ipm``'s ``lax`` with a ``while_loop`` that records its final step count (at run time)."""
 
@@ -70,8 +54,8 @@ def test_same_bits_as_every_step_and_fewer_steps(monkeypatch, dtype):
     counts = []
     _counting_lax(monkeypatch, counts)
     settings = ipm.IPMSettings()
-    early = _compiled(lambda Q: ipm.solve(Q, settings, stop_when_done=True))
-    fixed = _compiled(lambda Q: ipm.solve(Q, settings))
+    early = default_emitters_jit(lambda Q: ipm.solve(Q, settings, stop_when_done=True))
+    fixed = default_emitters_jit(lambda Q: ipm.solve(Q, settings))
     problems = qp_corpus.make_corpus(3 * len(KINDS), seed=3, kinds=KINDS)
     problems.append(qp_corpus.make_problem("infeasible", np.random.default_rng(0)))
     n = max(p["q"].shape[0] for p in problems)
@@ -91,8 +75,8 @@ def test_same_bits_as_every_step_and_fewer_steps(monkeypatch, dtype):
         return jnp.sum(ipm.solve(Q._replace(q=q), implicit, stop_when_done=stop).x ** 2)
 
     Q = QP(*(jnp.asarray(problems[0][k], dtype) for k in ("P", "q", "A", "l", "u")))
-    g_early = _compiled(jax.grad(lambda q: loss(q, True)))(Q.q)
-    g_fixed = _compiled(jax.grad(lambda q: loss(q, False)))(Q.q)
+    g_early = default_emitters_jit(jax.grad(lambda q: loss(q, True)))(Q.q)
+    g_fixed = default_emitters_jit(jax.grad(lambda q: loss(q, False)))(Q.q)
     assert np.all(np.isfinite(np.asarray(g_fixed)))
     np.testing.assert_array_equal(np.asarray(g_early), np.asarray(g_fixed))
 
@@ -122,7 +106,7 @@ def test_cascade_fallback_same_bits_as_every_step(monkeypatch):
         return orig(*args, **kwargs)
 
     def run():  # a cold step, then a warm one (tests/states.py's batched_runner, compiled)
-        f = _compiled(batched_solve(cfg))
+        f = default_emitters_jit(batched_solve(cfg))
         state = jax.vmap(lambda _: cascade.init_state(cfg, rob.nv, rows))(jnp.arange(B))
         outs = []
         for _ in range(2):

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from states import batched_runner, batched_solve, random_terms
+from states import batched_runner, batched_solve, default_emitters_jit, random_terms
 
 from hqp_jax import cascade, controller, robot, sim, tasks
 
@@ -183,7 +183,8 @@ def test_levels_below_a_full_rank_level_are_not_computed(monkeypatch, formulatio
         ctrl = controller.Controller(ROBOT, levels, cascade.CascadeConfig(
             formulation, skip_pinned=skip))
         assert ctrl.full_rank == (False, True, False)
-        step = jax.jit(ctrl.control)
+        # Two programs compared bit for bit: XLA's default emitters (see tests/states.py).
+        step = default_emitters_jit(ctrl.control)
         c0, res = len(calls), []
         for e in range(4):
             t = jax.tree.map(lambda a, e=e: a[e], terms)
