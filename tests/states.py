@@ -30,13 +30,15 @@ def batched_solve(cfg: cascade.CascadeConfig):
                     axis_name=sim.BATCH_AXIS)
 
 
-def batched_runner(cfg: cascade.CascadeConfig, nv: int, rows, n_envs: int, steps: int = 2):
+def batched_runner(cfg: cascade.CascadeConfig, nv: int, rows, n_envs: int, steps: int = 2,
+                   jit=jax.jit):
     """``run(problem) -> [(tau, info, state)] * steps`` for ``problem = (terms, levels,
     bounds)`` of ``n_envs`` envs: a cold step from ``cascade.init_state(cfg, nv, rows)``, then
     warm ones from each step's state, through one jitted :func:`batched_solve`, so every
     problem of the same shapes (the same test's cases differ only in values) shares one
-    compile. Blocks until the results, and every callback inside, are ready."""
-    f = jax.jit(batched_solve(cfg))
+    compile (``jit``: how; e.g. :func:`default_emitters_jit`). Blocks until the results, and
+    every callback inside, are ready."""
+    f = jit(batched_solve(cfg))
 
     def run(problem):
         state = jax.vmap(lambda _: cascade.init_state(cfg, nv, rows))(jnp.arange(n_envs))

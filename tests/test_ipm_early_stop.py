@@ -17,12 +17,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax import lax
-from states import batched_solve, default_emitters_jit, random_terms
+from states import batched_runner, default_emitters_jit, random_terms
 
 from hqp_jax import cascade, controller, ipm, qp_corpus, robot, sim
 from hqp_jax.qp import QP
 
 KINDS = ("rhqp_level1", "rhqp_level2", "hqp_level1", "hqp_level2", "regularization")
+
+
 def _counting_lax(monkeypatch, counts):
     """``ipm``'s ``lax`` with a ``while_loop`` that records its final step count (at run time)."""
 
@@ -105,14 +107,9 @@ def test_cascade_fallback_same_bits_as_every_step(monkeypatch):
         jax.debug.callback(lambda: ran.append(1))
         return orig(*args, **kwargs)
 
-    def run():  # a cold step, then a warm one (tests/states.py's batched_runner, compiled)
-        f = default_emitters_jit(batched_solve(cfg))
-        state = jax.vmap(lambda _: cascade.init_state(cfg, rob.nv, rows))(jnp.arange(B))
-        outs = []
-        for _ in range(2):
-            tau, info, state = f(terms, levels, bounds, state)
-            outs.append((tau, info, state))
-        return jax.block_until_ready(outs)
+    def run():  # a cold step, then a warm one
+        return batched_runner(cfg, rob.nv, rows, B, jit=default_emitters_jit)(
+            (terms, levels, bounds))
 
     monkeypatch.setattr(cascade.ipm, "solve", solve)
     early = run()
