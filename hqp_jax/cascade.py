@@ -63,7 +63,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hqp_jax import batchwise, checks, ipm, kkt, nullspace, precision
+from hqp_jax import batchwise, checks, ipm, kkt, nullspace, precision, triangular
 from hqp_jax import qp as qpsolve
 from hqp_jax.dynamics import Terms
 from hqp_jax.tasks import TaskRows
@@ -795,7 +795,8 @@ def solve(
     # The step's only triangular solve: L⁻ᵀ = M⁻¹ L (the Cholesky coordinates' M⁻¹T), then
     # M⁻¹ = L⁻ᵀ L⁻¹ and the returned q̈ as matrix products (on a GPU fused, where two
     # triangular solves per M⁻¹ and per q̈ are library calls of their own).
-    Lit = jax.scipy.linalg.solve_triangular(L.T, eye, lower=False)
+    # (hqp_jax.triangular: one Pallas kernel per batch on a GPU, solve_triangular elsewhere)
+    Lit = triangular.inverse_transpose(L)
     Minv = Lit @ Lit.T
     Minv = 0.5 * (Minv + Minv.T)
     if config.formulation == "osf":

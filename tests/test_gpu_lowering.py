@@ -21,7 +21,8 @@ from hqp_jax import robot as robot_mod
 # full_rank). ADMM levels solve it too, on its null space likewise (two more kernels). A
 # posture level 2 on three joints pins the space too (12 + 3 rows) but not by structure: the
 # regularization is solved, after a first stage of level 2's task rows where it can be
-# skipped when pinned (cascade._level), three more kernels.
+# skipped when pinned (cascade._level), three more kernels. Every config also lowers one
+# triangular.py kernel: the step's L⁻ᵀ of the Cholesky factor of M (cascade.solve).
 YAWS = ("lift", "left_shoulder_yaw", "right_shoulder_yaw")
 CONFIGS = {
     "default": ({}, "kkt.py", 2, 2, 2),  # kkt="sweep" on a GPU
@@ -50,8 +51,9 @@ def test_gpu_rollout_triton_modules_verify(name, monkeypatch):
     assert errors == []
     files = sorted(k.rsplit("/", 1)[-1].split(":")[0] for k in errors.kernels)
     assert files == sorted([level_kernel] * levels * per_level
-                           + ["nullspace.py"] * null_spaces), errors.kernels
-    assert text.count("__gpu$xla.gpu.triton") == errors.lowered == levels * per_level + null_spaces
+                           + ["nullspace.py"] * null_spaces + ["triangular.py"]), errors.kernels
+    assert (text.count("__gpu$xla.gpu.triton") == errors.lowered
+            == levels * per_level + null_spaces + 1)
     # no kernel loops as scf.while: qp_kernel's early stop written with while_loops aborted
     # Triton's compiler on an H200 (2026-12-20) though the verifier accepted it
     assert not any("scf.while" in str(m) for m in errors.modules)
