@@ -39,26 +39,12 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from hqp_jax import precision
+from hqp_jax import kkt, precision
+from hqp_jax.qp_kernel import IMPLS, resolve
 
 __all__ = ["IMPLS", "inverse_transpose", "resolve"]
 
-IMPLS = ("auto", "pallas", "interpret", "xla")
 _NUM_WARPS = 1  # one warp per env: the 16 × 16 block is 8 registers per thread
-
-
-def resolve(impl: str) -> str:
-    """``"auto"`` → ``"pallas"`` on a GPU backend, ``"xla"`` otherwise; others unchanged."""
-    if impl not in IMPLS:
-        raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
-    if impl == "auto":
-        return "pallas" if jax.default_backend() == "gpu" else "xla"
-    return impl
-
-
-def block_size(n: int) -> int:
-    """The kernel's block extent for an n × n factor: a power of two, at least 16 (Triton)."""
-    return max(16, 1 << (n - 1).bit_length())
 
 
 def _back_substitution(L: jax.Array) -> jax.Array:
@@ -87,7 +73,7 @@ def _pallas(L: jax.Array, interpret: bool) -> jax.Array:
     from jax.experimental import pallas as pl
 
     n = L.shape[0]
-    N = block_size(n)
+    N = kkt.block_size(n)  # a power of two, at least 16 (Triton blocks)
     Lp = jnp.eye(N, dtype=L.dtype).at[:n, :n].set(jnp.tril(L))
 
     def kernel(l_ref, x_ref):
