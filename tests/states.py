@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from hqp_jax import cascade, dynamics, sim
+from hqp_jax import cascade, controller, dynamics, sim
+from hqp_jax import robot as robot_mod
 
 
 def random_terms(robot, rng: np.random.Generator, n: int, scale: float = 0.3):
@@ -21,6 +22,22 @@ def random_terms(robot, rng: np.random.Generator, n: int, scale: float = 0.3):
         d.qvel[:] = rng.normal(scale=scale, size=m.nv)
         out.append(jax.tree.map(np.copy, dynamics.mujoco_terms(robot, d)))
     return jax.tree.map(lambda *a: jnp.asarray(np.stack(a)), *out)
+
+
+def tight_limit_problem(n_envs: int, seed: int = 7, limit_scale: float = 0.3):
+    """``(robot, problem, rows)``: ``n_envs`` :func:`random_terms` states of the bundled robot
+    under :func:`hqp_jax.controller.paper_controller`'s two levels, its torque limits scaled by
+    ``limit_scale`` (0.3×: bounds are held, and from a cold start the empty warm active set
+    fails, so the fallback runs). ``problem = (terms, levels, bounds)`` and ``rows`` (each
+    level's row count) are what :func:`batched_runner` takes."""
+    rob = robot_mod.load()
+    terms = random_terms(rob, np.random.default_rng(seed), n_envs)
+    ctrl = controller.paper_controller(rob)
+    params = jax.vmap(lambda t: ctrl.default_params(t))(terms)
+    bounds = params.bounds._replace(tau_min=limit_scale * params.bounds.tau_min,
+                                    tau_max=limit_scale * params.bounds.tau_max)
+    levels = tuple(jax.vmap(ctrl.rows)(terms, params))
+    return rob, (terms, levels, bounds), [lv.A.shape[1] for lv in levels]
 
 
 def batched_solve(cfg: cascade.CascadeConfig):

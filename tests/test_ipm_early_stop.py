@@ -17,9 +17,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax import lax
-from states import batched_runner, default_emitters_jit, random_terms
+from states import batched_runner, default_emitters_jit, tight_limit_problem
 
-from hqp_jax import cascade, controller, ipm, qp_corpus, robot, sim
+from hqp_jax import cascade, ipm, qp_corpus, sim
 from hqp_jax.qp import QP
 
 KINDS = ("rhqp_level1", "rhqp_level2", "hqp_level1", "hqp_level2", "regularization")
@@ -90,15 +90,8 @@ def test_cascade_fallback_same_bits_as_every_step(monkeypatch):
     0.3×, where the empty warm active set fails and the interior point runs: torques,
     diagnostics and warm starts of two steps equal bit for bit to those of the same cascade
     with the fixed 50-step loop."""
-    rob = robot.load()
     B = 4
-    terms = random_terms(rob, np.random.default_rng(7), B)
-    ctrl = controller.paper_controller(rob)
-    params = jax.vmap(lambda t: ctrl.default_params(t))(terms)
-    bounds = params.bounds._replace(tau_min=0.3 * params.bounds.tau_min,
-                                    tau_max=0.3 * params.bounds.tau_max)
-    levels = tuple(jax.vmap(ctrl.rows)(terms, params))
-    rows = [lv.A.shape[1] for lv in levels]
+    rob, problem, rows = tight_limit_problem(B)
     cfg = cascade.CascadeConfig(batch_axis=sim.BATCH_AXIS)
     ran = []
     orig = ipm.solve
@@ -108,8 +101,7 @@ def test_cascade_fallback_same_bits_as_every_step(monkeypatch):
         return orig(*args, **kwargs)
 
     def run():  # a cold step, then a warm one
-        return batched_runner(cfg, rob.nv, rows, B, jit=default_emitters_jit)(
-            (terms, levels, bounds))
+        return batched_runner(cfg, rob.nv, rows, B, jit=default_emitters_jit)(problem)
 
     monkeypatch.setattr(cascade.ipm, "solve", solve)
     early = run()

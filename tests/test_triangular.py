@@ -110,24 +110,16 @@ def test_cascade_with_the_kernel(monkeypatch):
     ``solve_triangular`` to 1e-7 relative (float64; measured 2e-9: round-off of the 15 × 15
     inverse, ~1e-15, amplified by the levels' reduced problems as between any two correct
     implementations of a level solve, cf. ``CascadeConfig.native``)."""
-    from states import batched_runner, random_terms
+    from states import batched_runner, tight_limit_problem
 
-    from hqp_jax import controller, sim
-    from hqp_jax import robot as robot_mod
+    from hqp_jax import sim
 
-    rob = robot_mod.load()
     B = 4
-    terms = random_terms(rob, np.random.default_rng(7), B)
-    ctrl = controller.paper_controller(rob)
-    params = jax.vmap(lambda t: ctrl.default_params(t))(terms)
-    bounds = params.bounds._replace(tau_min=0.3 * params.bounds.tau_min,
-                                    tau_max=0.3 * params.bounds.tau_max)
-    levels = tuple(jax.vmap(ctrl.rows)(terms, params))
-    rows = [lv.A.shape[1] for lv in levels]
+    rob, problem, rows = tight_limit_problem(B)
     cfg = cascade.CascadeConfig(batch_axis=sim.BATCH_AXIS)
 
     def run():
-        return batched_runner(cfg, rob.nv, rows, B)((terms, levels, bounds))
+        return batched_runner(cfg, rob.nv, rows, B)(problem)
 
     base = run()
     monkeypatch.setattr(triangular, "resolve", lambda impl: "interpret")
