@@ -74,7 +74,7 @@ def _pallas(L: jax.Array, interpret: bool) -> jax.Array:
 
     n = L.shape[0]
     N = kkt.block_size(n)  # a power of two, at least 16 (Triton blocks)
-    Lp = jnp.eye(N, dtype=L.dtype).at[:n, :n].set(jnp.tril(L))
+    Lp = jnp.eye(N, dtype=L.dtype).at[:n, :n].set(L)  # the kernel reads the lower triangle
 
     def kernel(l_ref, x_ref):
         x_ref[...] = _back_substitution(l_ref[...])
