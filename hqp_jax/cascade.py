@@ -478,13 +478,16 @@ def _reduced_solve(P, q, C, lo, hi, x0, Z, warm_x, warm_y, settings, eq_rows=(),
     """Solve min ½xᵀPx + qᵀx s.t. lo ≤ C x ≤ hi over x = x0 + Z z; returns (x, sol).
 
     ``eq_rows`` (static) are the equality rows (the dynamics rows of hqp); ``batch`` (static)
-    is the fast path's :class:`_FastPath`."""
+    is the fast path's :class:`_FastPath`. ``Z=None`` is the whole space (the first level,
+    ``Z = I``): the same problem without the products with the identity (on a GPU, batched
+    GEMMs of their own)."""
     with jax.named_scope("hqp.reduce"):  # the level's problem on the null space
-        Pz = Z.T @ P @ Z
+        whole = Z is None
+        Pz = P if whole else Z.T @ P @ Z
         Pz = 0.5 * (Pz + Pz.T)
-        qz = Z.T @ (P @ x0 + q)
+        qz = P @ x0 + q if whole else Z.T @ (P @ x0 + q)
         Cx0 = C @ x0
-        Az = C @ Z
+        Az = C if whole else C @ Z
         lz, uz = lo - Cx0, hi - Cx0
         # A row that is numerically zero on the null space (already held by the pins) cannot
         # change at this level: drop it (zero row, no bounds). Left in, the solver's row
@@ -500,7 +503,7 @@ def _reduced_solve(P, q, C, lo, hi, x0, Z, warm_x, warm_y, settings, eq_rows=(),
         lz = jnp.where(dead, -jnp.inf, lz)
         uz = jnp.where(dead, jnp.inf, uz)
         problem = qpsolve.QP(P=Pz, q=qz, A=Az, l=lz, u=uz)
-        z_prev = Z.T @ (warm_x - x0)  # the previous control step's solution, reduced
+        z_prev = warm_x - x0 if whole else Z.T @ (warm_x - x0)  # the last step's, reduced
     with jax.named_scope("hqp.qp"):
         if isinstance(settings, ipm.IPMSettings):
             # Start at the higher level's solution (z = 0), which is feasible for this level.
@@ -516,7 +519,7 @@ def _reduced_solve(P, q, C, lo, hi, x0, Z, warm_x, warm_y, settings, eq_rows=(),
         else:
             warm = qpsolve.QPState(x=z_prev, z=jnp.clip(Az @ z_prev, lz, uz), y=warm_y)
             sol = _admm_solve(batch.admm, problem, settings, warm)
-    return x0 + Z @ sol.x, sol
+    return x0 + (sol.x if whole else Z @ sol.x), sol
 
 
 def _warm_level_core(settings, eq_rows, batch, problem, warm, warm_y, z_ref):
@@ -974,9 +977,9 @@ def _level(config, settings, batch, pins, task_rows: int, n_x: int, prior, x0, m
     change. The basis spans the same subspace as one pass where the rank is clear: only the
     pivot order between the two blocks differs, the rank test is the same."""
     dtype = x0.dtype
-    if not pins:  # the first level: the whole space
-        Z, n_free, basis = _null_basis(config, jnp.zeros((0, n_x), dtype), n_x, prior)
-        return (*solve(x0, Z), n_free, basis)
+    if not pins:  # the first level: the whole space (Z = I, passed as None)
+        _, n_free, basis = _null_basis(config, jnp.zeros((0, n_x), dtype), n_x, prior)
+        return (*solve(x0, None), n_free, basis)
     # Only where the task rows alone can fill the space. Elsewhere (the paper's level 2, below
     # level 1's 12 task rows) only frozen bound rows can pin a level, rarely, while the
     # decision and its per-env selects are paid on every step: level 2's own scope held 9.1 ns

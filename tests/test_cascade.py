@@ -467,3 +467,38 @@ def test_float32_matches_float64(background_result):
     assert out["max_rel_err_gs"] <= 1e-4, out
     assert out["same_null_space_gs"], out
     assert all(s == cascade.OK for s in out["status_gs"]), out
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("fast", [False, True])
+def test_first_level_without_identity_products_is_the_same(fast):
+    """The first level's problem on the whole space (``Z=None``) is the one with ``Z = I``
+    (``IᵀPI``, ``Iᵀq``, ``CI`` are exact in floating point), so the solution, multipliers and
+    residuals agree to 1e-9 and the status is equal, for the interior point and for its warm
+    fast path (float64, a 15-variable level with 12 task rows and 15 two-sided bound rows, 3
+    of them binding). The two programs compile differently, so the interior point's sums
+    round differently; that flipped its polish's acceptance here (``polished``, not
+    compared: the polished and the unpolished point are 8e-12 apart)."""
+    rng = np.random.default_rng(5)
+    n = 15
+    G, c = rng.normal(size=(12, n)), rng.normal(size=12)
+    C = np.linalg.qr(rng.normal(size=(n, n)))[0] + 0.1 * rng.normal(size=(n, n))
+    free = np.linalg.lstsq(G, c, rcond=None)[0]
+    half = np.abs(C @ free) + 0.5
+    half[:3] = 0.5 * np.abs(C @ free)[:3]  # three rows bind
+    args = [jnp.asarray(a) for a in (G.T @ G, -G.T @ c, C, -half, half)]
+    x0 = jnp.zeros(n)
+    warm_x, warm_y = jnp.asarray(0.1 * rng.normal(size=n)), jnp.zeros(n)
+    settings = cascade.CascadeConfig().qp
+    run = jax.jit(lambda Z: cascade._reduced_solve(*args, x0, Z, warm_x, warm_y, settings,
+                                                   fast=fast))
+    whole, eye = run(None), run(jnp.eye(n))
+    assert bool(jnp.all(whole[1].status == eye[1].status))
+    for a, b in zip(jax.tree.leaves((whole[0], whole[1]._replace(polished=None))),
+                    jax.tree.leaves((eye[0], eye[1]._replace(polished=None))), strict=True):
+        a, b = np.asarray(a), np.asarray(b)
+        if np.issubdtype(a.dtype, np.floating):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * (1 + np.max(np.abs(b))))
+        else:
+            np.testing.assert_array_equal(a, b)
+    assert float(jnp.max(jnp.abs(C @ whole[0]) - half)) <= 1e-9  # the bounds hold
