@@ -64,7 +64,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from hqp_jax import precision
+from hqp_jax import padded, precision
 
 METHODS = ("auto", "eigh", "gram_schmidt")
 
@@ -351,7 +351,6 @@ def gram_schmidt_pallas(Rn: jax.Array, rank_tol: float, interpret: bool = False,
 
     r, n = Rn.shape
     N, Rp = kernel_rows(n), kernel_rows(r)
-    Rpad = jnp.zeros((Rp, N), Rn.dtype).at[:r, :n].set(Rn)
     sq, vec = jax.ShapeDtypeStruct((N, N), Rn.dtype), jax.ShapeDtypeStruct((N,), Rn.dtype)
     params = {}
     if not interpret:
@@ -361,20 +360,19 @@ def gram_schmidt_pallas(Rn: jax.Array, rank_tol: float, interpret: bool = False,
     if init is None:
         def kernel(r_ref, z_ref, f_ref, q_ref, k_ref):
             z_ref[...], f_ref[...], q_ref[...], k_ref[...] = _gram_schmidt(
-                r_ref[...], n, rank_tol, r=r)
+                padded.block(r_ref, (Rp, N)), n, rank_tol, r=r)
 
-        args = (Rpad,)
+        args = (Rn,)
     else:
         Q, kept = init
 
         def kernel(r_ref, q0_ref, k0_ref, z_ref, f_ref, q_ref, k_ref):
+            # the unpadded arrays read into zero-padded blocks (hqp_jax.padded)
             z_ref[...], f_ref[...], q_ref[...], k_ref[...] = _gram_schmidt(
-                r_ref[...], n, rank_tol, (q0_ref[...], k0_ref[...]), r)
+                padded.block(r_ref, (Rp, N)), n, rank_tol,
+                (padded.block(q0_ref, (N, N)), padded.block(k0_ref, (N,))), r)
 
-        def pad(a):
-            return jnp.zeros((N,) * a.ndim, a.dtype).at[tuple(slice(0, n) for _ in a.shape)].set(a)
-
-        args = (Rpad, pad(Q), pad(kept))
+        args = (Rn, Q, kept)
     call = pl.pallas_call(kernel, out_shape=(sq, vec, sq, vec), interpret=interpret, **params)
     Z, free, Q, kept = call(*args)
     return Z[:n, :n], free[:n], Q[:n, :n], kept[:n]

@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from hqp_jax import kkt, precision
+from hqp_jax import kkt, padded, precision
 from hqp_jax.qp_kernel import IMPLS, resolve
 
 __all__ = ["IMPLS", "inverse_transpose", "resolve"]
@@ -74,10 +74,9 @@ def _pallas(L: jax.Array, interpret: bool) -> jax.Array:
 
     n = L.shape[0]
     N = kkt.block_size(n)  # a power of two, at least 16 (Triton blocks)
-    Lp = jnp.eye(N, dtype=L.dtype).at[:n, :n].set(L)  # the kernel reads the lower triangle
 
-    def kernel(l_ref, x_ref):
-        x_ref[...] = _back_substitution(l_ref[...])
+    def kernel(l_ref, x_ref):  # L padded with the identity, in registers
+        x_ref[...] = _back_substitution(padded.block(l_ref, (N, N), eye=True))
 
     params = {}
     if not interpret:
@@ -86,7 +85,7 @@ def _pallas(L: jax.Array, interpret: bool) -> jax.Array:
         params = dict(compiler_params=plt.CompilerParams(num_warps=_NUM_WARPS))
     call = pl.pallas_call(kernel, out_shape=jax.ShapeDtypeStruct((N, N), L.dtype),
                           interpret=interpret, **params)
-    return call(Lp)[:n, :n]
+    return call(L)[:n, :n]
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
