@@ -27,6 +27,13 @@ Two ways to solve it, the same answer to round-off:
   a power of two) in registers; elsewhere as plain JAX (the same arithmetic, used by the CPU
   tests as the kernel's reference).
 
+XLA assembles and pads ``K₀`` (one fusion per level, 3.8 and 7.4 ns per env-step at levels 1
+and 2 on an H100 at 16 384 envs). Two kernel variants measured slower or no faster (session
+38, not kept): assembling ``K₀`` inside the kernel from ``(P, Aw, a)`` by masked index loads
+(:mod:`hqp_jax.padded`) made the kernel 36.5 instead of 14.4 ns at level 1; the symmetric
+sweep operator (one column reduction per sweep instead of three) ran within Gauss–Jordan's
+spread on an H200.
+
 ``method="auto"`` picks ``"sweep"`` on a GPU and ``"lu"`` elsewhere. Forward only: the
 cascade differentiates its level solves through their own implicit VJP.
 
