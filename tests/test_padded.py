@@ -1,6 +1,6 @@
 """hqp_jax.padded: unpadded refs read into power-of-two blocks inside a Pallas kernel
 (interpret mode here; the GPU lowering is checked with the kernels that use it, in
-test_kkt, test_nullspace and test_triangular)."""
+test_nullspace and test_triangular)."""
 
 import jax
 import jax.numpy as jnp
